@@ -1,0 +1,28 @@
+# vla_client_lib: everything a client needs (gRPC stub wrapper, frame sources, synthetic
+# episode generator, JSON/table output, episode runner). Code includes "clients/...".
+add_library(vla_client_lib STATIC
+  episode_runner.cc
+  frame_source.cc
+  output_format.cc
+  policy_client.cc
+  synthetic_episode.cc)
+target_include_directories(vla_client_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/..)
+target_link_libraries(vla_client_lib PUBLIC
+  vla_proto
+  vla_opencv
+  nlohmann_json::nlohmann_json
+  PkgConfig::GRPCPP
+  protobuf::libprotobuf
+  absl::status
+  absl::statusor
+  absl::strings
+  absl::str_format
+  absl::time
+  Threads::Threads)
+
+add_executable(vla-client main.cc)
+target_link_libraries(vla-client PRIVATE
+  vla_client_lib
+  absl::flags
+  absl::flags_parse
+  absl::flags_usage)

@@ -1,0 +1,297 @@
+#include "clients/policy_client.h"
+
+#include <chrono>
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_replace.h"
+#include "absl/strings/str_split.h"
+#include "absl/strings/string_view.h"
+#include "absl/strings/strip.h"
+#include "google/protobuf/descriptor.h"
+#include "google/protobuf/reflection.h"
+
+namespace vla::clients {
+namespace {
+
+using vla::v1::ReusePolicy;
+
+struct PolicyNameEntry {
+  absl::string_view name;
+  ReusePolicy policy;
+};
+constexpr PolicyNameEntry kPolicyNames[] = {
+    {"none", vla::v1::POLICY_NONE},
+    {"infoentropy", vla::v1::POLICY_INFOENTROPY},
+    {"visual_entropy", vla::v1::POLICY_VISUAL_ENTROPY},
+    {"attention_entropy", vla::v1::POLICY_ATTENTION_ENTROPY},
+    {"static_combined", vla::v1::POLICY_STATIC_COMBINED},
+    {"vla_cache", vla::v1::POLICY_VLA_CACHE},
+    {"fastv", vla::v1::POLICY_FASTV},
+    {"sparsevlm", vla::v1::POLICY_SPARSEVLM},
+};
+
+std::chrono::system_clock::time_point DeadlineAfter(absl::Duration d) {
+  return std::chrono::system_clock::now() + absl::ToChronoMilliseconds(d);
+}
+
+}  // namespace
+
+absl::Status FromGrpcStatus(const grpc::Status& status) {
+  if (status.ok()) return absl::OkStatus();
+  return absl::Status(static_cast<absl::StatusCode>(status.error_code()), status.error_message());
+}
+
+std::string FormatStatus(const absl::Status& status) {
+  return absl::StrCat(absl::StatusCodeToString(status.code()), ": ", status.message());
+}
+
+absl::StatusOr<ReusePolicy> ParsePolicyName(absl::string_view name) {
+  std::string key = absl::StrReplaceAll(absl::AsciiStrToLower(name), {{"-", "_"}});
+  if (key.empty() || key == "default" || key == "unspecified") {
+    return vla::v1::POLICY_UNSPECIFIED;
+  }
+  for (const PolicyNameEntry& e : kPolicyNames) {
+    if (key == e.name) return e.policy;
+  }
+  std::string known;
+  for (const PolicyNameEntry& e : kPolicyNames) absl::StrAppend(&known, " ", e.name);
+  return absl::InvalidArgumentError(
+      absl::StrCat("unknown policy \"", name, "\"; known: default", known));
+}
+
+std::string PolicyName(ReusePolicy policy) {
+  if (policy == vla::v1::POLICY_UNSPECIFIED) return "default";
+  for (const PolicyNameEntry& e : kPolicyNames) {
+    if (policy == e.policy) return std::string(e.name);
+  }
+  return absl::StrCat("unknown(", static_cast<int>(policy), ")");
+}
+
+absl::StatusOr<vla::v1::ReuseParams> ParseReuseParams(absl::string_view text) {
+  using google::protobuf::FieldDescriptor;
+  vla::v1::ReuseParams params;
+  const google::protobuf::Descriptor* desc = params.GetDescriptor();
+  const google::protobuf::Reflection* refl = params.GetReflection();
+  for (absl::string_view item : absl::StrSplit(text, ',', absl::SkipWhitespace())) {
+    std::vector<absl::string_view> kv = absl::StrSplit(item, absl::MaxSplits('=', 1));
+    if (kv.size() != 2) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("reuse params: \"", item, "\" is not key=value"));
+    }
+    const absl::string_view key = absl::StripAsciiWhitespace(kv[0]);
+    const absl::string_view value = absl::StripAsciiWhitespace(kv[1]);
+    const FieldDescriptor* field = desc->FindFieldByName(std::string(key));
+    if (field == nullptr || field->is_repeated()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("reuse params: unknown parameter \"", key, "\"; see vla.v1.ReuseParams"));
+    }
+    const auto bad = [&] {
+      return absl::InvalidArgumentError(
+          absl::StrCat("reuse params: bad value \"", value, "\" for ", key));
+    };
+    switch (field->cpp_type()) {
+      case FieldDescriptor::CPPTYPE_UINT32: {
+        uint32_t v;
+        if (!absl::SimpleAtoi(value, &v)) return bad();
+        refl->SetUInt32(&params, field, v);
+        break;
+      }
+      case FieldDescriptor::CPPTYPE_INT32: {
+        int32_t v;
+        if (!absl::SimpleAtoi(value, &v)) return bad();
+        refl->SetInt32(&params, field, v);
+        break;
+      }
+      case FieldDescriptor::CPPTYPE_UINT64: {
+        uint64_t v;
+        if (!absl::SimpleAtoi(value, &v)) return bad();
+        refl->SetUInt64(&params, field, v);
+        break;
+      }
+      case FieldDescriptor::CPPTYPE_DOUBLE: {
+        double v;
+        if (!absl::SimpleAtod(value, &v)) return bad();
+        refl->SetDouble(&params, field, v);
+        break;
+      }
+      case FieldDescriptor::CPPTYPE_FLOAT: {
+        float v;
+        if (!absl::SimpleAtof(value, &v)) return bad();
+        refl->SetFloat(&params, field, v);
+        break;
+      }
+      case FieldDescriptor::CPPTYPE_BOOL: {
+        bool v;
+        if (!absl::SimpleAtob(value, &v)) return bad();
+        refl->SetBool(&params, field, v);
+        break;
+      }
+      default:
+        return absl::InvalidArgumentError(
+            absl::StrCat("reuse params: parameter ", key, " cannot be set from the CLI"));
+    }
+  }
+  return params;
+}
+
+// ---------------------------------------------------------------------------------------------
+// EpisodeStream
+
+EpisodeStream::EpisodeStream(vla::v1::PolicyService::Stub* stub, absl::Duration timeout) {
+  context_.set_deadline(DeadlineAfter(timeout));
+  stream_ = stub->StreamEpisode(&context_);
+}
+
+EpisodeStream::~EpisodeStream() {
+  if (!finished_) {
+    context_.TryCancel();
+    (void)stream_->Finish();
+  }
+}
+
+absl::StatusOr<vla::v1::StreamEpisodeResponse> EpisodeStream::RoundTrip(
+    const vla::v1::StreamEpisodeRequest& msg) {
+  if (finished_) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("stream already finished: ", FormatStatus(final_status_)));
+  }
+  vla::v1::StreamEpisodeResponse reply;
+  if (stream_->Write(msg) && stream_->Read(&reply)) return reply;
+  // The stream broke: the real reason is in the final status.
+  (void)stream_->WritesDone();
+  absl::Status status = FromGrpcStatus(stream_->Finish());
+  finished_ = true;
+  if (status.ok()) {
+    status = absl::InternalError("stream: server closed the stream without replying");
+  }
+  final_status_ = status;
+  return status;
+}
+
+absl::StatusOr<vla::v1::StartEpisodeResponse> EpisodeStream::Start(
+    const vla::v1::StartEpisodeRequest& req) {
+  vla::v1::StreamEpisodeRequest msg;
+  *msg.mutable_start() = req;
+  absl::StatusOr<vla::v1::StreamEpisodeResponse> reply = RoundTrip(msg);
+  if (!reply.ok()) return reply.status();
+  if (!reply->has_started()) {
+    return absl::InternalError("stream: reply to start is not `started`");
+  }
+  return std::move(*reply->mutable_started());
+}
+
+absl::StatusOr<vla::v1::StepResponse> EpisodeStream::Step(const vla::v1::StepRequest& req) {
+  vla::v1::StreamEpisodeRequest msg;
+  *msg.mutable_step() = req;
+  absl::StatusOr<vla::v1::StreamEpisodeResponse> reply = RoundTrip(msg);
+  if (!reply.ok()) return reply.status();
+  if (!reply->has_step()) {
+    return absl::InternalError("stream: reply to step is not `step`");
+  }
+  return std::move(*reply->mutable_step());
+}
+
+absl::Status EpisodeStream::Finish() {
+  if (!finished_) {
+    (void)stream_->WritesDone();
+    // The server sends nothing after the half-close; drain defensively.
+    vla::v1::StreamEpisodeResponse extra;
+    while (stream_->Read(&extra)) {
+    }
+    final_status_ = FromGrpcStatus(stream_->Finish());
+    finished_ = true;
+  }
+  return final_status_;
+}
+
+// ---------------------------------------------------------------------------------------------
+// PolicyClient
+
+PolicyClient::PolicyClient(std::string target, std::shared_ptr<grpc::Channel> channel,
+                           const ClientOptions& options)
+    : target_(std::move(target)),
+      options_(options),
+      channel_(std::move(channel)),
+      stub_(vla::v1::PolicyService::NewStub(channel_)) {}
+
+absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Connect(const std::string& target,
+                                                                    const ClientOptions& options) {
+  if (target.empty()) return absl::InvalidArgumentError("server address is empty");
+  grpc::ChannelArguments args;
+  args.SetMaxReceiveMessageSize(options.max_receive_message_bytes);
+  args.SetMaxSendMessageSize(-1);
+  std::shared_ptr<grpc::Channel> channel =
+      grpc::CreateCustomChannel(target, grpc::InsecureChannelCredentials(), args);
+  if (options.connect_timeout > absl::ZeroDuration() &&
+      !channel->WaitForConnected(DeadlineAfter(options.connect_timeout))) {
+    return absl::UnavailableError(absl::StrCat("cannot connect to server ", target, " within ",
+                                               absl::FormatDuration(options.connect_timeout)));
+  }
+  return std::unique_ptr<PolicyClient>(new PolicyClient(target, std::move(channel), options));
+}
+
+void PolicyClient::SetDeadline(grpc::ClientContext* ctx) const {
+  ctx->set_deadline(DeadlineAfter(options_.rpc_timeout));
+}
+
+absl::StatusOr<vla::v1::GetModelInfoResponse> PolicyClient::GetModelInfo() {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx);
+  vla::v1::GetModelInfoResponse resp;
+  absl::Status s = FromGrpcStatus(stub_->GetModelInfo(&ctx, vla::v1::GetModelInfoRequest(), &resp));
+  if (!s.ok()) return s;
+  return resp;
+}
+
+absl::StatusOr<vla::v1::PredictResponse> PolicyClient::Predict(const vla::v1::PredictRequest& req) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx);
+  vla::v1::PredictResponse resp;
+  absl::Status s = FromGrpcStatus(stub_->Predict(&ctx, req, &resp));
+  if (!s.ok()) return s;
+  return resp;
+}
+
+absl::StatusOr<vla::v1::StartEpisodeResponse> PolicyClient::StartEpisode(
+    const vla::v1::StartEpisodeRequest& req) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx);
+  vla::v1::StartEpisodeResponse resp;
+  absl::Status s = FromGrpcStatus(stub_->StartEpisode(&ctx, req, &resp));
+  if (!s.ok()) return s;
+  return resp;
+}
+
+absl::StatusOr<vla::v1::StepResponse> PolicyClient::Step(const vla::v1::StepRequest& req) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx);
+  vla::v1::StepResponse resp;
+  absl::Status s = FromGrpcStatus(stub_->Step(&ctx, req, &resp));
+  if (!s.ok()) return s;
+  return resp;
+}
+
+absl::StatusOr<vla::v1::EndEpisodeResponse> PolicyClient::EndEpisode(
+    const std::string& session_id) {
+  grpc::ClientContext ctx;
+  SetDeadline(&ctx);
+  vla::v1::EndEpisodeRequest req;
+  req.set_session_id(session_id);
+  vla::v1::EndEpisodeResponse resp;
+  absl::Status s = FromGrpcStatus(stub_->EndEpisode(&ctx, req, &resp));
+  if (!s.ok()) return s;
+  return resp;
+}
+
+std::unique_ptr<EpisodeStream> PolicyClient::OpenStream(absl::Duration total_timeout) {
+  return std::unique_ptr<EpisodeStream>(new EpisodeStream(stub_.get(), total_timeout));
+}
+
+}  // namespace vla::clients

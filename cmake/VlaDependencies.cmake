@@ -1,0 +1,54 @@
+# Finds every external dependency once, as imported targets the modules link against.
+find_package(Threads REQUIRED)
+find_package(absl CONFIG REQUIRED)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(SENTENCEPIECE REQUIRED IMPORTED_TARGET sentencepiece)
+find_package(nlohmann_json 3 REQUIRED)
+find_package(ZLIB REQUIRED)
+
+# BLAS: OpenBLAS through its cblas interface.
+pkg_check_modules(OPENBLAS REQUIRED IMPORTED_TARGET openblas)
+
+
+# OpenCV: Debian's per-module -dev packages ship no CMake config, so the modules are found by
+# hand.
+find_path(OPENCV_INCLUDE_DIR opencv2/core.hpp PATH_SUFFIXES opencv4 REQUIRED)
+add_library(vla_opencv INTERFACE)
+foreach(m core imgproc imgcodecs videoio)
+  find_library(OPENCV_${m}_LIB opencv_${m} REQUIRED)
+  target_link_libraries(vla_opencv INTERFACE ${OPENCV_${m}_LIB})
+endforeach()
+target_include_directories(vla_opencv SYSTEM INTERFACE ${OPENCV_INCLUDE_DIR})
+
+if(VLA_BUILD_SERVER)
+  find_package(Protobuf REQUIRED)
+  pkg_check_modules(GRPCPP REQUIRED IMPORTED_TARGET grpc++)
+  find_library(GRPCPP_REFLECTION_LIB grpc++_reflection REQUIRED)
+  find_program(GRPC_CPP_PLUGIN grpc_cpp_plugin REQUIRED)
+  find_package(prometheus-cpp CONFIG REQUIRED)
+endif()
+
+if(VLA_BUILD_TESTS)
+  find_package(GTest REQUIRED)
+endif()
+
+# CUDA
+set(VLA_HAVE_CUDA OFF)
+if(NOT VLA_CUDA STREQUAL "OFF")
+  include(CheckLanguage)
+  if(NOT CMAKE_CUDA_COMPILER AND EXISTS /usr/local/cuda/bin/nvcc)
+    set(CMAKE_CUDA_COMPILER /usr/local/cuda/bin/nvcc)
+  endif()
+  check_language(CUDA)
+  if(CMAKE_CUDA_COMPILER)
+    enable_language(CUDA)
+    find_package(CUDAToolkit REQUIRED)
+    set(VLA_HAVE_CUDA ON)
+    if(NOT CMAKE_CUDA_ARCHITECTURES)
+      set(CMAKE_CUDA_ARCHITECTURES 90)
+    endif()
+  elseif(VLA_CUDA STREQUAL "ON")
+    message(FATAL_ERROR "VLA_CUDA=ON but no CUDA compiler was found")
+  endif()
+endif()
+message(STATUS "VLA: CUDA backend ${VLA_HAVE_CUDA}")

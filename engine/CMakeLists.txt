@@ -1,0 +1,57 @@
+# vla_engine: model execution (checkpoint loading, tokenizer, backends, the OpenVLA graph).
+# Knows nothing of gRPC.
+file(GLOB VLA_ENGINE_SRCS CONFIGURE_DEPENDS
+  core/*.cc checkpoint/*.cc tokenizer/*.cc cpu/*.cc openvla/*.cc kv_cache/*.cc)
+add_library(vla_engine STATIC ${VLA_ENGINE_SRCS})
+target_include_directories(vla_engine PUBLIC ${CMAKE_SOURCE_DIR})
+target_link_libraries(vla_engine
+  PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span absl::time
+         absl::flat_hash_map absl::synchronization
+  PRIVATE PkgConfig::OPENBLAS nlohmann_json::nlohmann_json ZLIB::ZLIB
+          Threads::Threads)
+target_compile_options(vla_engine PRIVATE -Wall -Wextra -Wno-unused-parameter)
+
+if(VLA_HAVE_CUDA)
+  file(GLOB VLA_CUDA_SRCS CONFIGURE_DEPENDS cuda/*.cu cuda/*.cc)
+  if(VLA_CUDA_SRCS)
+    add_library(vla_engine_cuda STATIC ${VLA_CUDA_SRCS})
+    target_include_directories(vla_engine_cuda PUBLIC ${CMAKE_SOURCE_DIR})
+    target_link_libraries(vla_engine_cuda PUBLIC absl::status absl::statusor absl::strings
+                          CUDA::cudart CUDA::cublas CUDA::cublasLt)
+    target_link_libraries(vla_engine PUBLIC vla_engine_cuda)
+    target_compile_definitions(vla_engine PUBLIC VLA_HAVE_CUDA=1)
+  endif()
+endif()
+
+# Tools: each engine/tools/<name>.cc with a main() becomes build/bin/vla-<name> (underscores
+# become dashes), linked against the engine.
+file(GLOB VLA_TOOL_SRCS CONFIGURE_DEPENDS tools/*.cc)
+file(GLOB VLA_TOOL_LIB_SRCS CONFIGURE_DEPENDS tools/lib/*.cc)
+if(VLA_TOOL_LIB_SRCS)
+  add_library(vla_tools_lib STATIC ${VLA_TOOL_LIB_SRCS})
+  target_include_directories(vla_tools_lib PUBLIC ${CMAKE_SOURCE_DIR})
+  target_link_libraries(vla_tools_lib PUBLIC vla_engine absl::flags absl::flags_parse
+                        PRIVATE PkgConfig::SENTENCEPIECE nlohmann_json::nlohmann_json)
+endif()
+foreach(src ${VLA_TOOL_SRCS})
+  get_filename_component(stem ${src} NAME_WE)
+  string(REPLACE "_" "-" exe "vla-${stem}")
+  add_executable(${exe} ${src})
+  target_link_libraries(${exe} PRIVATE vla_engine absl::flags absl::flags_parse
+                        PkgConfig::SENTENCEPIECE nlohmann_json::nlohmann_json)
+  if(TARGET vla_tools_lib)
+    target_link_libraries(${exe} PRIVATE vla_tools_lib)
+  endif()
+endforeach()
+
+# The embedded default model, generated at build time by vla-make-tiny-model (fixed seed).
+if(TARGET vla-make-tiny-model)
+  add_custom_command(
+    OUTPUT ${VLA_DEFAULT_MODEL_DIR}/config.json
+    COMMAND vla-make-tiny-model --out ${VLA_DEFAULT_MODEL_DIR} --seed 0
+    DEPENDS vla-make-tiny-model
+    COMMENT "Generating the embedded tiny OpenVLA checkpoint")
+  add_custom_target(vla_tiny_model ALL DEPENDS ${VLA_DEFAULT_MODEL_DIR}/config.json)
+else()
+  add_custom_target(vla_tiny_model)
+endif()

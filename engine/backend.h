@@ -1,0 +1,98 @@
+// The Backend: the ~20 operations the OpenVLA graph is written against (design.md §3).
+//
+// Contracts shared by every op:
+// - Activations are 2-D row-major Tensors of the backend's activation dtype (f32 on CPU);
+//   weights are whatever UploadWeight produced. Inputs may be strided views; outputs must be
+//   allocated by the caller with Alloc (contiguous) unless the op says "in place".
+// - Ops are asynchronous with respect to the host on device backends; `Synchronize` waits.
+//   Host-side spans (positions, ids, masks) are read before the call returns.
+// - Errors (shape mismatches) are programming errors inside the engine and are checked with
+//   VLA_CHECK; backend failures (allocation, device errors) surface as absl::Status from
+//   Alloc/UploadWeight/Synchronize.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <span>
+#include <string>
+
+#include "absl/status/statusor.h"
+#include "engine/checkpoint/safetensors.h"
+#include "engine/core/tensor.h"
+
+namespace vla {
+
+struct AttentionShape {
+  int num_heads = 0;
+  int num_kv_heads = 0;  // grouped-query when < num_heads
+  int head_dim = 0;
+  float scale = 0.0f;    // usually 1/sqrt(head_dim)
+  bool causal = false;   // key visible iff key_pos <= query_pos (absolute positions)
+};
+
+class Backend {
+ public:
+  virtual ~Backend() = default;
+  virtual Device device() const = 0;
+  virtual std::string name() const = 0;
+  virtual DType activation_dtype() const = 0;
+
+  // Memory.
+  virtual absl::StatusOr<Tensor> Alloc(int64_t rows, int64_t cols) = 0;
+  // Weight in the backend's weight format (f32 on CPU, bf16 on CUDA), any float source dtype.
+  // `rows` x `cols` is the 2-D view of the tensor (e.g. [out, in] for Linear weights).
+  virtual absl::StatusOr<Tensor> UploadWeight(const checkpoint::TensorView& src, int64_t rows,
+                                              int64_t cols) = 0;
+  // Host f32 <-> activation tensor.
+  virtual absl::Status Upload(std::span<const float> host, const Tensor& dst) = 0;
+  virtual absl::Status Download(const Tensor& src, std::span<float> host) = 0;
+  virtual absl::Status Synchronize() = 0;
+
+  // y = x · wᵀ (+ bias). x [M, K], w [N, K], bias [1, N] or empty, y [M, N].
+  virtual void MatMul(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y) = 0;
+  // Row-wise LayerNorm with affine weight and bias [1, D].
+  virtual void LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps,
+                         const Tensor& y) = 0;
+  // Row-wise RMSNorm (Llama): x * rsqrt(mean(x²) + eps) * w.
+  virtual void RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& y) = 0;
+  // In place: exact (erf) GELU.
+  virtual void Gelu(const Tensor& x) = 0;
+  // out = silu(gate) * up.
+  virtual void SiluMul(const Tensor& gate, const Tensor& up, const Tensor& out) = 0;
+  // In place: x += y (same shape) or x += y broadcast over rows when y has one row.
+  virtual void Add(const Tensor& x, const Tensor& y) = 0;
+  // In place: x[r, c] *= scale[0, c] (LayerScale).
+  virtual void MulColumns(const Tensor& x, const Tensor& scale) = 0;
+  // out[i] = table[ids[i]].
+  virtual void EmbedRows(const Tensor& table, std::span<const int32_t> ids, const Tensor& out) = 0;
+  // out[i] = src[idx[i]]  /  dst[idx[i]] = src[i].
+  virtual void GatherRows(const Tensor& src, std::span<const int32_t> idx, const Tensor& out) = 0;
+  virtual void ScatterRows(const Tensor& src, std::span<const int32_t> idx, const Tensor& dst) = 0;
+  // Copies src into dst (same shape; either may be strided).
+  virtual void Copy(const Tensor& src, const Tensor& dst) = 0;
+  // In place rotate-half RoPE on every head of x [T, heads*head_dim] at positions[T].
+  virtual void Rope(const Tensor& x, std::span<const int32_t> positions, int head_dim,
+                    float theta) = 0;
+  // Softmax attention of queries q [Tq, H*hd] at q_pos over keys/values k, v [Tk, Hkv*hd]
+  // whose row j sits at absolute position j. `key_visible` (empty = all) masks keys out.
+  // out [Tq, H*hd]. With shape.causal, key j is visible to query i iff j <= q_pos[i].
+  virtual void Attention(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
+                         const Tensor& v, std::span<const uint8_t> key_visible,
+                         const AttentionShape& shape, const Tensor& out) = 0;
+  // Attention probabilities for a few query rows: probs [Tq * H, Tk] (row = query i, head h at
+  // i*H + h), same masking as Attention. For attention statistics, never the whole prompt.
+  virtual void AttentionProbs(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
+                              std::span<const uint8_t> key_visible, const AttentionShape& shape,
+                              const Tensor& probs) = 0;
+  // Image [3*H, W] (channel planes stacked) → patches [(H/p)*(W/p), 3*p*p], row-major patch
+  // order, each row (c, ky, kx) like a Conv2d weight [D, 3, p, p].
+  virtual void Patchify(const Tensor& image, int height, int width, int patch,
+                        const Tensor& patches) = 0;
+  // Per row: index of the maximum; ties go to the lowest index. Values are first rounded to
+  // bf16 when `round_bf16` (the reference's logits are bf16).
+  virtual absl::StatusOr<std::vector<int32_t>> ArgmaxRows(const Tensor& x, bool round_bf16) = 0;
+};
+
+std::unique_ptr<Backend> MakeCpuBackend();
+
+}  // namespace vla

@@ -1,0 +1,671 @@
+#include "engine/openvla/model.h"
+
+#include <algorithm>
+#include <cmath>
+#include <set>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "engine/checkpoint/tensor_table.h"
+#include "engine/core/check.h"
+#include "engine/core/status_macros.h"
+#include "engine/openvla/preprocess.h"
+
+namespace vla::openvla {
+namespace {
+
+struct Linear {
+  Tensor w, b;  // w [out, in]; b [1, out] or empty
+};
+
+struct VitBlock {
+  Tensor norm1_w, norm1_b, norm2_w, norm2_b, ls1, ls2;
+  Linear qkv, proj, fc1, fc2;
+};
+
+struct VitTower {
+  checkpoint::VisionTowerConfig cfg;
+  std::string dump_name;
+  Tensor cls, reg, pos;  // [1, D], [R, D], [256, D]
+  Linear patch;          // [D, 3*p*p]
+  std::vector<VitBlock> blocks;  // up to and including the taken block
+};
+
+struct LlamaLayer {
+  Tensor in_norm, post_norm;
+  Tensor wq, wk, wv, wo, gate, up, down;
+};
+
+// Loads tensors by name with shape checks; records what was used.
+class WeightLoader {
+ public:
+  WeightLoader(const checkpoint::Checkpoint& ckpt, Backend* backend, const checkpoint::OpenVlaConfig& cfg)
+      : ckpt_(ckpt), backend_(backend) {
+    for (const auto& s : checkpoint::RequiredTensors(cfg)) expected_[s.name] = s.shape;
+  }
+
+  absl::StatusOr<Tensor> Get(const std::string& name, int64_t rows, int64_t cols) {
+    const checkpoint::TensorView* t = ckpt_.Find(name);
+    if (t == nullptr) return absl::NotFoundError(absl::StrCat("checkpoint lacks tensor \"", name, "\""));
+    auto it = expected_.find(name);
+    VLA_CHECK(it != expected_.end());
+    if (t->shape != it->second) {
+      return absl::InvalidArgumentError(absl::StrCat("tensor \"", name, "\" has shape [",
+                                                     absl::StrJoin(t->shape, ", "), "], expected [",
+                                                     absl::StrJoin(it->second, ", "), "]"));
+    }
+    return backend_->UploadWeight(*t, rows, cols);
+  }
+  absl::StatusOr<Linear> GetLinear(const std::string& prefix, int64_t out, int64_t in, bool bias) {
+    Linear l;
+    ASSIGN_OR_RETURN(l.w, Get(prefix + ".weight", out, in));
+    if (bias) {
+      ASSIGN_OR_RETURN(l.b, Get(prefix + ".bias", 1, out));
+    }
+    return l;
+  }
+
+ private:
+  const checkpoint::Checkpoint& ckpt_;
+  Backend* backend_;
+  std::map<std::string, std::vector<int64_t>> expected_;
+};
+
+// Every tensor in the checkpoint must be required or known-unused; every required one present.
+absl::Status CheckTensorTable(const checkpoint::OpenVlaConfig& cfg, const checkpoint::Checkpoint& ckpt) {
+  std::map<std::string, std::vector<int64_t>> known;
+  for (const auto& s : checkpoint::RequiredTensors(cfg)) known[s.name] = s.shape;
+  std::set<std::string> unused;
+  for (const auto& s : checkpoint::UnusedTensors(cfg)) {
+    known[s.name] = s.shape;
+    unused.insert(s.name);
+  }
+  for (const auto& [name, view] : ckpt.tensors()) {
+    auto it = known.find(name);
+    if (it == known.end()) {
+      return absl::InvalidArgumentError(absl::StrCat("checkpoint has unexpected tensor \"", name,
+                                                     "\" [", absl::StrJoin(view->shape, ", "), "]"));
+    }
+    if (view->shape != it->second) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "tensor \"", name, "\" has shape [", absl::StrJoin(view->shape, ", "), "], expected [",
+          absl::StrJoin(it->second, ", "), "]"));
+    }
+  }
+  for (const auto& [name, shape] : known) {
+    if (!unused.count(name) && ckpt.Find(name) == nullptr) {
+      return absl::NotFoundError(absl::StrCat("checkpoint lacks tensor \"", name, "\" [",
+                                              absl::StrJoin(shape, ", "), "]"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<VitTower> LoadTower(WeightLoader& wl, const std::string& prefix,
+                                   const checkpoint::VisionTowerConfig& c, std::string dump_name) {
+  VitTower t;
+  t.cfg = c;
+  t.dump_name = std::move(dump_name);
+  const int64_t d = c.embed_dim;
+  if (c.class_token) {
+    ASSIGN_OR_RETURN(t.cls, wl.Get(prefix + "cls_token", 1, d));
+  }
+  if (c.num_registers > 0) {
+    ASSIGN_OR_RETURN(t.reg, wl.Get(prefix + "reg_token", c.num_registers, d));
+  }
+  ASSIGN_OR_RETURN(t.pos, wl.Get(prefix + "pos_embed", c.num_patches(), d));
+  ASSIGN_OR_RETURN(t.patch, wl.GetLinear(prefix + "patch_embed.proj", d,
+                                         3LL * c.patch_size * c.patch_size, true));
+  for (int i = 0; i <= c.taken_block; ++i) {
+    const std::string p = absl::StrCat(prefix, "blocks.", i, ".");
+    VitBlock b;
+    ASSIGN_OR_RETURN(b.norm1_w, wl.Get(p + "norm1.weight", 1, d));
+    ASSIGN_OR_RETURN(b.norm1_b, wl.Get(p + "norm1.bias", 1, d));
+    ASSIGN_OR_RETURN(b.norm2_w, wl.Get(p + "norm2.weight", 1, d));
+    ASSIGN_OR_RETURN(b.norm2_b, wl.Get(p + "norm2.bias", 1, d));
+    ASSIGN_OR_RETURN(b.qkv, wl.GetLinear(p + "attn.qkv", 3 * d, d, true));
+    ASSIGN_OR_RETURN(b.proj, wl.GetLinear(p + "attn.proj", d, d, true));
+    ASSIGN_OR_RETURN(b.fc1, wl.GetLinear(p + "mlp.fc1", c.mlp_hidden, d, true));
+    ASSIGN_OR_RETURN(b.fc2, wl.GetLinear(p + "mlp.fc2", d, c.mlp_hidden, true));
+    if (c.layer_scale) {
+      ASSIGN_OR_RETURN(b.ls1, wl.Get(p + "ls1.scale_factor", 1, d));
+      ASSIGN_OR_RETURN(b.ls2, wl.Get(p + "ls2.scale_factor", 1, d));
+    }
+    t.blocks.push_back(std::move(b));
+  }
+  return t;
+}
+
+}  // namespace
+
+double PrefillFlops(const checkpoint::LlamaConfig& c, std::span<const int> rows_per_layer,
+                    std::span<const double> attn_pairs_per_layer) {
+  const double d = c.hidden_size, m = c.intermediate_size;
+  const double kv = static_cast<double>(c.num_key_value_heads) * c.head_dim();
+  double f = 0;
+  for (size_t l = 0; l < rows_per_layer.size(); ++l) {
+    const double n = rows_per_layer[l];
+    f += 2 * n * d * (2 * d + 2 * kv) + 2 * n * 3 * d * m;
+    if (l < attn_pairs_per_layer.size()) f += 2 * 2 * attn_pairs_per_layer[l] * d;
+  }
+  return f + 2 * d * c.vocab_size;
+}
+
+struct OpenVlaModel::Impl {
+  checkpoint::OpenVlaConfig cfg;
+  Backend* be = nullptr;
+  DumpFn dump;
+  VitTower dino, siglip;
+  Linear fc1, fc2, fc3;
+  Tensor embed;  // [vocab, d]
+  std::vector<LlamaLayer> layers;
+  Tensor final_norm;
+  Tensor lm_head;  // [vocab, d]
+
+  void Dump(std::string_view name, const Tensor& t) {
+    if (dump) dump(name, t);
+  }
+
+  absl::StatusOr<Tensor> Alloc(int64_t r, int64_t c) { return be->Alloc(r, c); }
+
+  // Runs one tower over B images: pixel planes for this tower → [B * 256, D] patch features.
+  absl::StatusOr<Tensor> RunTower(const VitTower& t, std::span<const std::vector<float>* const> px,
+                                  int channel_offset) {
+    const auto& c = t.cfg;
+    const int64_t B = static_cast<int64_t>(px.size());
+    const int64_t P = c.num_patches(), pre = c.num_prefix_tokens(), T = P + pre, D = c.embed_dim;
+    const int64_t plane = static_cast<int64_t>(kImageSize) * kImageSize;
+    ASSIGN_OR_RETURN(Tensor x, Alloc(B * T, D));
+    ASSIGN_OR_RETURN(Tensor img, Alloc(3 * kImageSize, kImageSize));
+    ASSIGN_OR_RETURN(Tensor patches, Alloc(P, 3LL * c.patch_size * c.patch_size));
+    for (int64_t b = 0; b < B; ++b) {
+      RETURN_IF_ERROR(be->Upload(
+          std::span<const float>(px[b]->data() + channel_offset * plane, 3 * plane), img));
+      be->Patchify(img, kImageSize, kImageSize, c.patch_size, patches);
+      Tensor xb = x.RowSlice(b * T, (b + 1) * T);
+      Tensor body = xb.RowSlice(pre, T);
+      be->MatMul(patches, t.patch.w, t.patch.b, body);
+      be->Add(body, t.pos);
+      if (c.class_token) be->Copy(t.cls, xb.RowSlice(0, 1));
+      if (c.num_registers > 0) be->Copy(t.reg, xb.RowSlice(c.class_token ? 1 : 0, pre));
+    }
+    Dump(absl::StrCat("vit.", t.dump_name, ".embed"), x);
+    ASSIGN_OR_RETURN(Tensor h, Alloc(B * T, D));
+    ASSIGN_OR_RETURN(Tensor qkv, Alloc(B * T, 3 * D));
+    ASSIGN_OR_RETURN(Tensor attn, Alloc(B * T, D));
+    ASSIGN_OR_RETURN(Tensor o, Alloc(B * T, D));
+    ASSIGN_OR_RETURN(Tensor mlp, Alloc(B * T, c.mlp_hidden));
+    std::vector<int32_t> pos(T);
+    for (int64_t i = 0; i < T; ++i) pos[i] = static_cast<int32_t>(i);
+    AttentionShape as{c.num_heads, c.num_heads, c.head_dim(),
+                      1.0f / std::sqrt(static_cast<float>(c.head_dim())), false};
+    for (size_t bi = 0; bi < t.blocks.size(); ++bi) {
+      const VitBlock& blk = t.blocks[bi];
+      be->LayerNorm(x, blk.norm1_w, blk.norm1_b, c.norm_eps, h);
+      be->MatMul(h, blk.qkv.w, blk.qkv.b, qkv);
+      for (int64_t b = 0; b < B; ++b) {
+        Tensor s = qkv.RowSlice(b * T, (b + 1) * T);
+        be->Attention(s.ColSlice(0, D), pos, s.ColSlice(D, 2 * D), s.ColSlice(2 * D, 3 * D), {}, as,
+                      attn.RowSlice(b * T, (b + 1) * T));
+      }
+      be->MatMul(attn, blk.proj.w, blk.proj.b, o);
+      if (c.layer_scale) be->MulColumns(o, blk.ls1);
+      be->Add(x, o);
+      be->LayerNorm(x, blk.norm2_w, blk.norm2_b, c.norm_eps, h);
+      be->MatMul(h, blk.fc1.w, blk.fc1.b, mlp);
+      be->Gelu(mlp);
+      be->MatMul(mlp, blk.fc2.w, blk.fc2.b, o);
+      if (c.layer_scale) be->MulColumns(o, blk.ls2);
+      be->Add(x, o);
+      Dump(absl::StrCat("vit.", t.dump_name, ".block", bi, ".out"), x);
+    }
+    ASSIGN_OR_RETURN(Tensor out, Alloc(B * P, D));
+    for (int64_t b = 0; b < B; ++b) {
+      be->Copy(x.RowSlice(b * T + pre, (b + 1) * T), out.RowSlice(b * P, (b + 1) * P));
+    }
+    return out;
+  }
+
+  absl::StatusOr<Tensor> EncodeImages(std::span<const std::vector<float>* const> px) {
+    const int64_t B = static_cast<int64_t>(px.size());
+    for (const auto* p : px) {
+      if (p == nullptr || p->size() != 6ull * kImageSize * kImageSize) {
+        return absl::InvalidArgumentError("pixel values must be [6, 224, 224]");
+      }
+    }
+    const int64_t P = kNumVisualTokens, Dd = cfg.dino.embed_dim, Ds = cfg.siglip.embed_dim;
+    ASSIGN_OR_RETURN(Tensor fd, RunTower(dino, px, 0));
+    ASSIGN_OR_RETURN(Tensor fs, RunTower(siglip, px, 3));
+    Dump("vit.dino.out", fd);
+    Dump("vit.siglip.out", fs);
+    ASSIGN_OR_RETURN(Tensor fused, Alloc(B * P, Dd + Ds));
+    be->Copy(fd, fused.ColSlice(0, Dd));
+    be->Copy(fs, fused.ColSlice(Dd, Dd + Ds));
+    Dump("vit.fused", fused);
+    ASSIGN_OR_RETURN(Tensor h1, Alloc(B * P, cfg.projector_hidden()));
+    ASSIGN_OR_RETURN(Tensor h2, Alloc(B * P, cfg.text.hidden_size));
+    ASSIGN_OR_RETURN(Tensor out, Alloc(B * P, cfg.text.hidden_size));
+    be->MatMul(fused, fc1.w, fc1.b, h1);
+    be->Gelu(h1);
+    be->MatMul(h1, fc2.w, fc2.b, h2);
+    be->Gelu(h2);
+    be->MatMul(h2, fc3.w, fc3.b, out);
+    Dump("projector.out", out);
+    return out;
+  }
+
+  // Per-row bookkeeping of the concatenated prefill batch.
+  struct Row {
+    int item;
+    int32_t pos;
+    int stop;     // first layer this row is not computed
+    bool drop;    // at stop: drop (true) or reuse cached K/V (false)
+  };
+
+  absl::Status ValidateItem(const PrefillItem& it) {
+    const auto& t = cfg.text;
+    if (it.kv == nullptr) return absl::InvalidArgumentError("prefill item without a KV cache");
+    if (it.text_ids.size() < 2 || it.text_ids[0] != t.bos_token_id) {
+      return absl::InvalidArgumentError("prompt ids must start with BOS and hold text after it");
+    }
+    for (int id : it.text_ids) {
+      if (id < 0 || id >= t.vocab_size) {
+        return absl::InvalidArgumentError(absl::StrCat("token id ", id, " outside the vocabulary"));
+      }
+    }
+    if (it.kv->capacity() < PromptLength(static_cast<int>(it.text_ids.size()))) {
+      return absl::InvalidArgumentError("KV cache shorter than the prompt");
+    }
+    if (it.kv->num_layers() != t.num_hidden_layers) {
+      return absl::InvalidArgumentError("KV cache has the wrong layer count");
+    }
+    if (it.visual.rows() != kNumVisualTokens || it.visual.cols() != t.hidden_size) {
+      return absl::InvalidArgumentError("visual embeddings must be [256, hidden]");
+    }
+    if (it.plan != nullptr && !it.plan->empty()) {
+      if (it.plan->stop_layer.size() != kNumVisualTokens || it.plan->drop.size() != kNumVisualTokens) {
+        return absl::InvalidArgumentError("reuse plan must cover exactly 256 visual tokens");
+      }
+      for (int s : it.plan->stop_layer) {
+        if (s < 0) return absl::InvalidArgumentError("reuse plan has a negative layer");
+      }
+    }
+    if (it.capture != nullptr) {
+      for (int l : it.capture->layers) {
+        if (l < 0 || l >= t.num_hidden_layers) {
+          return absl::InvalidArgumentError(absl::StrCat("attention capture of layer ", l,
+                                                         " outside the model's ", t.num_hidden_layers));
+        }
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  absl::Status Prefill(std::span<PrefillItem> items) {
+    const auto& t = cfg.text;
+    const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
+    const int L = t.num_hidden_layers;
+    for (const auto& it : items) RETURN_IF_ERROR(ValidateItem(it));
+
+    // Assemble [BOS | 256 visual | text] of every item and the row table.
+    std::vector<Row> rows;
+    std::vector<int> prompt_len(items.size());
+    for (size_t i = 0; i < items.size(); ++i) {
+      const int n = PromptLength(static_cast<int>(items[i].text_ids.size()));
+      prompt_len[i] = n;
+      const ReusePlan* plan = items[i].plan;
+      const bool has_plan = plan != nullptr && !plan->empty();
+      for (int p = 0; p < n; ++p) {
+        Row r{static_cast<int>(i), p, kNeverStops, false};
+        if (has_plan && p >= 1 && p <= kNumVisualTokens) {
+          r.stop = plan->stop_layer[p - 1];
+          r.drop = plan->drop[p - 1] != 0;
+        }
+        rows.push_back(r);
+      }
+    }
+    ASSIGN_OR_RETURN(Tensor x, Alloc(static_cast<int64_t>(rows.size()), d));
+    {
+      int64_t off = 0;
+      for (size_t i = 0; i < items.size(); ++i) {
+        const auto& ids = items[i].text_ids;
+        std::vector<int32_t> bos = {ids[0]};
+        std::vector<int32_t> text(ids.begin() + 1, ids.end());
+        be->EmbedRows(embed, bos, x.RowSlice(off, off + 1));
+        be->Copy(items[i].visual, x.RowSlice(off + 1, off + 1 + kNumVisualTokens));
+        if (!text.empty()) {
+          be->EmbedRows(embed, text, x.RowSlice(off + 1 + kNumVisualTokens, off + prompt_len[i]));
+        }
+        off += prompt_len[i];
+      }
+    }
+    Dump("llm.inputs_embeds", x);
+
+    for (auto& it : items) {
+      it.tokens_per_layer.assign(L, 0);
+      it.stats = AttentionStats{};
+      if (it.capture != nullptr) {
+        const int nt = static_cast<int>(it.text_ids.size()) - 1;
+        it.stats.num_text = nt;
+        if (it.capture->text_to_vision_mean) it.stats.text_to_vision_mean.assign(nt * kNumVisualTokens, 0.f);
+        it.stats.layers = it.capture->layers;
+        it.stats.layer_text_to_vision.assign(it.capture->layers.size(),
+                                             std::vector<float>(nt * kNumVisualTokens, 0.f));
+        if (it.capture->layer_entropy) it.stats.layer_entropy.assign(L, 0.f);
+      }
+    }
+    std::vector<std::vector<double>> attn_pairs(items.size(), std::vector<double>(L, 0.0));
+
+    AttentionShape as{t.num_attention_heads, t.num_key_value_heads, t.head_dim(),
+                      1.0f / std::sqrt(static_cast<float>(t.head_dim())), true};
+    for (int l = 0; l < L; ++l) {
+      // Drop rows that stop at this layer (gather the survivors).
+      std::vector<int32_t> keep;
+      for (size_t r = 0; r < rows.size(); ++r) {
+        if (rows[r].stop > l) keep.push_back(static_cast<int32_t>(r));
+      }
+      if (keep.size() != rows.size()) {
+        ASSIGN_OR_RETURN(Tensor nx, Alloc(static_cast<int64_t>(keep.size()), d));
+        be->GatherRows(x, keep, nx);
+        std::vector<Row> nrows;
+        for (int32_t r : keep) nrows.push_back(rows[r]);
+        rows = std::move(nrows);
+        x = nx;
+      }
+      const int64_t M = static_cast<int64_t>(rows.size());
+      std::vector<int32_t> pos(M);
+      for (int64_t r = 0; r < M; ++r) pos[r] = rows[r].pos;
+      for (const Row& r : rows) items[r.item].tokens_per_layer[l]++;
+
+      const LlamaLayer& ly = layers[l];
+      ASSIGN_OR_RETURN(Tensor h, Alloc(M, d));
+      ASSIGN_OR_RETURN(Tensor q, Alloc(M, d));
+      ASSIGN_OR_RETURN(Tensor k, Alloc(M, kvd));
+      ASSIGN_OR_RETURN(Tensor v, Alloc(M, kvd));
+      ASSIGN_OR_RETURN(Tensor attn, Alloc(M, d));
+      be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
+      be->MatMul(h, ly.wq, Tensor(), q);
+      be->MatMul(h, ly.wk, Tensor(), k);
+      be->MatMul(h, ly.wv, Tensor(), v);
+      be->Rope(q, pos, t.head_dim(), t.rope_theta);
+      be->Rope(k, pos, t.head_dim(), t.rope_theta);
+
+      // Per item: write fresh K/V at their positions, then attend over the whole prompt range.
+      int64_t begin = 0;
+      while (begin < M) {
+        const int i = rows[begin].item;
+        int64_t end = begin;
+        while (end < M && rows[end].item == i) ++end;
+        PrefillItem& it = items[i];
+        const int n = prompt_len[i];
+        std::span<const int32_t> ipos(pos.data() + begin, end - begin);
+        Tensor kc = it.kv->k(l).RowSlice(0, n), vc = it.kv->v(l).RowSlice(0, n);
+        be->ScatterRows(k.RowSlice(begin, end), ipos, kc);
+        be->ScatterRows(v.RowSlice(begin, end), ipos, vc);
+        std::vector<uint8_t> visible;
+        bool any_dropped = false;
+        if (it.plan != nullptr && !it.plan->empty()) {
+          visible.assign(n, 1);
+          for (int j = 0; j < kNumVisualTokens; ++j) {
+            if (it.plan->drop[j] && it.plan->stop_layer[j] <= l) {
+              visible[j + 1] = 0;
+              any_dropped = true;
+            }
+          }
+        }
+        if (!any_dropped) visible.clear();
+        be->Attention(q.RowSlice(begin, end), ipos, kc, vc, visible, as, attn.RowSlice(begin, end));
+        for (int64_t r = begin; r < end; ++r) {
+          double vis = 0;
+          for (int j = 0; j <= pos[r]; ++j) vis += visible.empty() || visible[j];
+          attn_pairs[i][l] += vis;
+        }
+        if (it.capture != nullptr) {
+          RETURN_IF_ERROR(CaptureStats(it, l, q.RowSlice(begin, end), ipos, kc, visible, as, n));
+        }
+        begin = end;
+      }
+      Dump(absl::StrCat("llm.l", l, ".attn_out"), attn);
+      ASSIGN_OR_RETURN(Tensor o, Alloc(M, d));
+      be->MatMul(attn, ly.wo, Tensor(), o);
+      be->Add(x, o);
+      be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
+      ASSIGN_OR_RETURN(Tensor g, Alloc(M, t.intermediate_size));
+      ASSIGN_OR_RETURN(Tensor u, Alloc(M, t.intermediate_size));
+      be->MatMul(h, ly.gate, Tensor(), g);
+      be->MatMul(h, ly.up, Tensor(), u);
+      be->SiluMul(g, u, g);
+      be->MatMul(g, ly.down, Tensor(), o);
+      be->Add(x, o);
+      Dump(absl::StrCat("llm.l", l, ".out"), x);
+    }
+    for (auto& it : items) {
+      if (it.capture == nullptr) continue;
+      const float denom = static_cast<float>(L) * t.num_attention_heads;
+      for (float& a : it.stats.text_to_vision_mean) a /= denom;
+      for (auto& m : it.stats.layer_text_to_vision) {
+        for (float& a : m) a /= t.num_attention_heads;
+      }
+    }
+
+    // Last prompt row of every item → logits.
+    std::vector<int32_t> last;
+    for (size_t i = 0; i < items.size(); ++i) {
+      int found = -1;
+      for (size_t r = 0; r < rows.size(); ++r) {
+        if (rows[r].item == static_cast<int>(i) && rows[r].pos == prompt_len[i] - 1) found = static_cast<int>(r);
+      }
+      VLA_CHECK(found >= 0);
+      last.push_back(found);
+    }
+    ASSIGN_OR_RETURN(Tensor logits, Logits(x, last));
+    ASSIGN_OR_RETURN(std::vector<int32_t> next, be->ArgmaxRows(logits, /*round_bf16=*/false));
+    std::vector<float> host(logits.numel());
+    RETURN_IF_ERROR(be->Download(logits, host));
+    for (size_t i = 0; i < items.size(); ++i) {
+      items[i].next_token = next[i];
+      items[i].last_logits.assign(host.begin() + i * t.vocab_size, host.begin() + (i + 1) * t.vocab_size);
+      items[i].flops = PrefillFlops(t, items[i].tokens_per_layer, attn_pairs[i]);
+    }
+    return absl::OkStatus();
+  }
+
+  // Text query rows of one item: head probabilities over the prompt keys, folded into the stats.
+  absl::Status CaptureStats(PrefillItem& it, int l, const Tensor& q, std::span<const int32_t> ipos,
+                            const Tensor& kc, const std::vector<uint8_t>& visible,
+                            const AttentionShape& as, int n) {
+    const AttentionCapture& cap = *it.capture;
+    const bool want_layer = std::find(cap.layers.begin(), cap.layers.end(), l) != cap.layers.end();
+    if (!cap.text_to_vision_mean && !want_layer && !cap.layer_entropy) return absl::OkStatus();
+    const int text_start = 1 + kNumVisualTokens;
+    std::vector<int32_t> trow_idx, tpos;
+    for (size_t r = 0; r < ipos.size(); ++r) {
+      if (ipos[r] >= text_start) {
+        trow_idx.push_back(static_cast<int32_t>(r));
+        tpos.push_back(ipos[r]);
+      }
+    }
+    const int nt = static_cast<int>(trow_idx.size());
+    if (nt == 0) return absl::OkStatus();
+    const int H = as.num_heads;
+    ASSIGN_OR_RETURN(Tensor qt, Alloc(nt, q.cols()));
+    be->GatherRows(q, trow_idx, qt);
+    ASSIGN_OR_RETURN(Tensor probs, Alloc(static_cast<int64_t>(nt) * H, n));
+    be->AttentionProbs(qt, tpos, kc, visible, as, probs);
+    std::vector<float> p(probs.numel());
+    RETURN_IF_ERROR(be->Download(probs, p));
+    const size_t layer_slot =
+        want_layer ? std::find(cap.layers.begin(), cap.layers.end(), l) - cap.layers.begin() : 0;
+    double entropy_sum = 0;
+    std::vector<double> mean_row(n);
+    for (int w = 0; w < nt; ++w) {
+      const int wi = tpos[w] - text_start;  // index into W
+      std::fill(mean_row.begin(), mean_row.end(), 0.0);
+      for (int h = 0; h < H; ++h) {
+        const float* pr = &p[(static_cast<size_t>(w) * H + h) * n];
+        for (int j = 0; j < n; ++j) mean_row[j] += pr[j];
+        if (cap.text_to_vision_mean) {
+          float* acc = &it.stats.text_to_vision_mean[static_cast<size_t>(wi) * kNumVisualTokens];
+          for (int j = 0; j < kNumVisualTokens; ++j) acc[j] += pr[j + 1];
+        }
+      }
+      if (want_layer) {
+        float* acc = &it.stats.layer_text_to_vision[layer_slot][static_cast<size_t>(wi) * kNumVisualTokens];
+        for (int j = 0; j < kNumVisualTokens; ++j) acc[j] += static_cast<float>(mean_row[j + 1]);
+      }
+      if (cap.layer_entropy) {
+        double e = 0;
+        for (int j = 0; j < n; ++j) {
+          const double a = mean_row[j] / H;
+          e -= a * std::log(a + 1e-10);
+        }
+        entropy_sum += e;
+      }
+    }
+    if (cap.layer_entropy) it.stats.layer_entropy[l] = static_cast<float>(entropy_sum / nt);
+    return absl::OkStatus();
+  }
+
+  absl::StatusOr<Tensor> Logits(const Tensor& x, std::span<const int32_t> rows) {
+    const auto& t = cfg.text;
+    ASSIGN_OR_RETURN(Tensor sel, Alloc(static_cast<int64_t>(rows.size()), t.hidden_size));
+    be->GatherRows(x, rows, sel);
+    ASSIGN_OR_RETURN(Tensor normed, Alloc(sel.rows(), t.hidden_size));
+    be->RmsNorm(sel, final_norm, t.rms_norm_eps, normed);
+    Dump("llm.final_norm", normed);
+    ASSIGN_OR_RETURN(Tensor logits, Alloc(sel.rows(), t.vocab_size));
+    be->MatMul(normed, lm_head, Tensor(), logits);
+    return logits;
+  }
+
+  absl::Status Decode(std::span<DecodeItem> items) {
+    const auto& t = cfg.text;
+    const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
+    const int64_t B = static_cast<int64_t>(items.size());
+    std::vector<int32_t> ids(B), pos(B);
+    for (int64_t i = 0; i < B; ++i) {
+      const auto& it = items[i];
+      if (it.kv == nullptr || it.position < 0 || it.position >= it.kv->capacity()) {
+        return absl::InvalidArgumentError("decode position outside the KV cache");
+      }
+      if (it.token < 0 || it.token >= t.vocab_size) {
+        return absl::InvalidArgumentError(absl::StrCat("token id ", it.token, " outside the vocabulary"));
+      }
+      ids[i] = it.token;
+      pos[i] = it.position;
+    }
+    ASSIGN_OR_RETURN(Tensor x, Alloc(B, d));
+    be->EmbedRows(embed, ids, x);
+    ASSIGN_OR_RETURN(Tensor h, Alloc(B, d));
+    ASSIGN_OR_RETURN(Tensor q, Alloc(B, d));
+    ASSIGN_OR_RETURN(Tensor k, Alloc(B, kvd));
+    ASSIGN_OR_RETURN(Tensor v, Alloc(B, kvd));
+    ASSIGN_OR_RETURN(Tensor attn, Alloc(B, d));
+    ASSIGN_OR_RETURN(Tensor o, Alloc(B, d));
+    ASSIGN_OR_RETURN(Tensor g, Alloc(B, t.intermediate_size));
+    ASSIGN_OR_RETURN(Tensor u, Alloc(B, t.intermediate_size));
+    AttentionShape as{t.num_attention_heads, t.num_key_value_heads, t.head_dim(),
+                      1.0f / std::sqrt(static_cast<float>(t.head_dim())), true};
+    for (int l = 0; l < t.num_hidden_layers; ++l) {
+      const LlamaLayer& ly = layers[l];
+      be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
+      be->MatMul(h, ly.wq, Tensor(), q);
+      be->MatMul(h, ly.wk, Tensor(), k);
+      be->MatMul(h, ly.wv, Tensor(), v);
+      be->Rope(q, pos, t.head_dim(), t.rope_theta);
+      be->Rope(k, pos, t.head_dim(), t.rope_theta);
+      for (int64_t i = 0; i < B; ++i) {
+        const int p = pos[i];
+        Tensor kc = items[i].kv->k(l).RowSlice(0, p + 1), vc = items[i].kv->v(l).RowSlice(0, p + 1);
+        be->Copy(k.RowSlice(i, i + 1), kc.RowSlice(p, p + 1));
+        be->Copy(v.RowSlice(i, i + 1), vc.RowSlice(p, p + 1));
+        be->Attention(q.RowSlice(i, i + 1), std::span<const int32_t>(&pos[i], 1), kc, vc, {}, as,
+                      attn.RowSlice(i, i + 1));
+      }
+      be->MatMul(attn, ly.wo, Tensor(), o);
+      be->Add(x, o);
+      be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
+      be->MatMul(h, ly.gate, Tensor(), g);
+      be->MatMul(h, ly.up, Tensor(), u);
+      be->SiluMul(g, u, g);
+      be->MatMul(g, ly.down, Tensor(), o);
+      be->Add(x, o);
+    }
+    std::vector<int32_t> all(B);
+    for (int64_t i = 0; i < B; ++i) all[i] = static_cast<int32_t>(i);
+    ASSIGN_OR_RETURN(Tensor logits, Logits(x, all));
+    ASSIGN_OR_RETURN(std::vector<int32_t> next, be->ArgmaxRows(logits, false));
+    bool any_logits = false;
+    for (const auto& it : items) any_logits |= it.want_logits;
+    std::vector<float> host;
+    if (any_logits) {
+      host.resize(logits.numel());
+      RETURN_IF_ERROR(be->Download(logits, host));
+    }
+    for (int64_t i = 0; i < B; ++i) {
+      items[i].next_token = next[i];
+      if (items[i].want_logits) {
+        items[i].logits.assign(host.begin() + i * t.vocab_size, host.begin() + (i + 1) * t.vocab_size);
+      }
+    }
+    return absl::OkStatus();
+  }
+};
+
+OpenVlaModel::OpenVlaModel(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+OpenVlaModel::~OpenVlaModel() = default;
+const checkpoint::OpenVlaConfig& OpenVlaModel::config() const { return impl_->cfg; }
+Backend* OpenVlaModel::backend() const { return impl_->be; }
+void OpenVlaModel::set_dump(DumpFn fn) { impl_->dump = std::move(fn); }
+
+absl::StatusOr<std::unique_ptr<OpenVlaModel>> OpenVlaModel::Create(const std::string& dir,
+                                                                   Backend* backend) {
+  ASSIGN_OR_RETURN(checkpoint::OpenVlaConfig cfg, checkpoint::LoadOpenVlaConfig(dir));
+  ASSIGN_OR_RETURN(auto ckpt, checkpoint::Checkpoint::OpenDir(dir));
+  return Create(cfg, *ckpt, backend);
+}
+
+absl::StatusOr<std::unique_ptr<OpenVlaModel>> OpenVlaModel::Create(
+    const checkpoint::OpenVlaConfig& cfg, const checkpoint::Checkpoint& ckpt, Backend* backend) {
+  if (cfg.dino.num_patches() != kNumVisualTokens || cfg.siglip.num_patches() != kNumVisualTokens) {
+    return absl::InvalidArgumentError("both towers must produce 256 patches (224 px, patch 14)");
+  }
+  RETURN_IF_ERROR(CheckTensorTable(cfg, ckpt));
+  auto impl = std::make_unique<Impl>();
+  impl->cfg = cfg;
+  impl->be = backend;
+  WeightLoader wl(ckpt, backend, cfg);
+  ASSIGN_OR_RETURN(impl->dino, LoadTower(wl, "vision_backbone.featurizer.", cfg.dino, "dino"));
+  ASSIGN_OR_RETURN(impl->siglip, LoadTower(wl, "vision_backbone.fused_featurizer.", cfg.siglip, "siglip"));
+  const auto& t = cfg.text;
+  const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
+  ASSIGN_OR_RETURN(impl->fc1, wl.GetLinear("projector.fc1", cfg.projector_hidden(), cfg.fused_dim(), true));
+  ASSIGN_OR_RETURN(impl->fc2, wl.GetLinear("projector.fc2", d, cfg.projector_hidden(), true));
+  ASSIGN_OR_RETURN(impl->fc3, wl.GetLinear("projector.fc3", d, d, true));
+  ASSIGN_OR_RETURN(impl->embed, wl.Get("language_model.model.embed_tokens.weight", t.vocab_size, d));
+  for (int l = 0; l < t.num_hidden_layers; ++l) {
+    const std::string p = absl::StrCat("language_model.model.layers.", l, ".");
+    LlamaLayer ly;
+    ASSIGN_OR_RETURN(ly.in_norm, wl.Get(p + "input_layernorm.weight", 1, d));
+    ASSIGN_OR_RETURN(ly.post_norm, wl.Get(p + "post_attention_layernorm.weight", 1, d));
+    ASSIGN_OR_RETURN(ly.wq, wl.Get(p + "self_attn.q_proj.weight", d, d));
+    ASSIGN_OR_RETURN(ly.wk, wl.Get(p + "self_attn.k_proj.weight", kvd, d));
+    ASSIGN_OR_RETURN(ly.wv, wl.Get(p + "self_attn.v_proj.weight", kvd, d));
+    ASSIGN_OR_RETURN(ly.wo, wl.Get(p + "self_attn.o_proj.weight", d, d));
+    ASSIGN_OR_RETURN(ly.gate, wl.Get(p + "mlp.gate_proj.weight", t.intermediate_size, d));
+    ASSIGN_OR_RETURN(ly.up, wl.Get(p + "mlp.up_proj.weight", t.intermediate_size, d));
+    ASSIGN_OR_RETURN(ly.down, wl.Get(p + "mlp.down_proj.weight", d, t.intermediate_size));
+    impl->layers.push_back(std::move(ly));
+  }
+  ASSIGN_OR_RETURN(impl->final_norm, wl.Get("language_model.model.norm.weight", 1, d));
+  ASSIGN_OR_RETURN(impl->lm_head, wl.Get("language_model.lm_head.weight", t.vocab_size, d));
+  return std::unique_ptr<OpenVlaModel>(new OpenVlaModel(std::move(impl)));
+}
+
+absl::StatusOr<Tensor> OpenVlaModel::EncodeImages(std::span<const std::vector<float>* const> px) {
+  return impl_->EncodeImages(px);
+}
+absl::Status OpenVlaModel::Prefill(std::span<PrefillItem> items) { return impl_->Prefill(items); }
+absl::Status OpenVlaModel::Decode(std::span<DecodeItem> items) { return impl_->Decode(items); }
+
+}  // namespace vla::openvla

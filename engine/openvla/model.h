@@ -1,0 +1,93 @@
+// The OpenVLA forward written once against the Backend: both vision towers, the projector and
+// the Llama decoder with a per-session KV cache. Every call takes a batch (B >= 1) and runs the
+// same code for B = 1 (design.md §3).
+//
+// Thread: a model is used by one thread at a time (the engine thread).
+#pragma once
+
+#include <functional>
+#include <memory>
+#include <span>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "engine/backend.h"
+#include "engine/checkpoint/model_config.h"
+#include "engine/checkpoint/safetensors.h"
+#include "engine/kv_cache/kv_cache.h"
+#include "engine/openvla/reuse_plan.h"
+
+namespace vla::openvla {
+
+// Receives named intermediates (`vit.dino.block2.out`, `llm.l0.attn_out`, ...) when set; for
+// bisecting a mismatch against the reference. The tensor is only valid during the call.
+using DumpFn = std::function<void(std::string_view name, const Tensor& t)>;
+
+struct PrefillItem {
+  kv_cache::KvCache* kv = nullptr;
+  Tensor visual;                  // [256, hidden] projector output of this session's image
+  std::span<const int> text_ids;  // prompt ids, BOS first (the image goes after BOS)
+  const ReusePlan* plan = nullptr;          // null or empty: full prefill
+  const AttentionCapture* capture = nullptr;  // null: no statistics
+
+  // Outputs.
+  std::vector<float> last_logits;  // [vocab] at the last prompt position
+  int next_token = -1;             // argmax of last_logits (lowest id on ties)
+  AttentionStats stats;
+  std::vector<int> tokens_per_layer;  // prompt rows computed in each layer
+  double flops = 0;                   // FLOPs of this prefill as computed (see PrefillFlops)
+};
+
+struct DecodeItem {
+  kv_cache::KvCache* kv = nullptr;
+  int token = 0;     // input token
+  int position = 0;  // its absolute position (prompt length + k)
+  bool want_logits = false;
+  // Outputs.
+  int next_token = -1;
+  std::vector<float> logits;  // filled when want_logits
+};
+
+// Analytic FLOPs of one prefill (multiply-add = 2 FLOPs): per layer l with n_l computed rows,
+// a_l (query, visible key) pairs, d hidden, kv the K/V width, m the MLP width:
+//   2·n_l·d·(2d + 2kv) [q,k,v,o] + 2·n_l·3·d·m [gate, up, down] + 2·2·a_l·d [QKᵀ and PV],
+// plus the final norm-free lm_head of the last row: 2·d·vocab.
+double PrefillFlops(const checkpoint::LlamaConfig& c, std::span<const int> rows_per_layer,
+                    std::span<const double> attn_pairs_per_layer);
+
+class OpenVlaModel {
+ public:
+  // Loads config.json and the safetensors of `dir` onto `backend`. The tensor table is strict:
+  // missing, mis-shaped or unknown tensors are errors naming the tensor.
+  static absl::StatusOr<std::unique_ptr<OpenVlaModel>> Create(const std::string& dir,
+                                                              Backend* backend);
+  static absl::StatusOr<std::unique_ptr<OpenVlaModel>> Create(
+      const checkpoint::OpenVlaConfig& config, const checkpoint::Checkpoint& ckpt,
+      Backend* backend);
+  ~OpenVlaModel();
+
+  const checkpoint::OpenVlaConfig& config() const;
+  Backend* backend() const;
+  void set_dump(DumpFn fn);
+
+  // pixel_values: B images, each [6 * 224 * 224] plane-major (NormalizeForTowers).
+  // Returns the projector output [B * 256, hidden]; image b owns rows [256 b, 256 b + 256).
+  absl::StatusOr<Tensor> EncodeImages(std::span<const std::vector<float>* const> pixel_values);
+
+  // Prompt length of a prefill: 1 (BOS) + 256 + text ids after BOS.
+  static int PromptLength(int num_text_ids) { return num_text_ids + kNumVisualTokens; }
+
+  // One prefill for every item (caches must hold PromptLength positions plus the decode room).
+  absl::Status Prefill(std::span<PrefillItem> items);
+  // One decode pass for every item.
+  absl::Status Decode(std::span<DecodeItem> items);
+
+ private:
+  struct Impl;
+  explicit OpenVlaModel(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace vla::openvla

@@ -1,0 +1,171 @@
+#include "engine/openvla/pipeline.h"
+
+#include <chrono>
+#include <filesystem>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "engine/core/status_macros.h"
+#include "engine/openvla/action_decoder.h"
+
+namespace vla::openvla {
+namespace {
+
+double MsSince(std::chrono::steady_clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+}
+
+}  // namespace
+
+Pipeline::~Pipeline() = default;
+
+absl::StatusOr<std::unique_ptr<Pipeline>> Pipeline::Create(const PipelineOptions& options,
+                                                           std::unique_ptr<Backend> backend) {
+  if (backend == nullptr) return absl::InvalidArgumentError("no backend");
+  std::unique_ptr<Pipeline> p(new Pipeline());
+  p->backend_ = std::move(backend);
+  ASSIGN_OR_RETURN(p->model_, OpenVlaModel::Create(options.model_dir, p->backend_.get()));
+  const std::string tok = (std::filesystem::path(options.model_dir) / "tokenizer.model").string();
+  ASSIGN_OR_RETURN(p->tokenizer_, tokenizer::Tokenizer::FromFile(tok));
+  const auto& cfg = p->model_->config();
+  if (p->tokenizer_->vocab_size() != cfg.action_vocab_size()) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "tokenizer has ", p->tokenizer_->vocab_size(), " pieces but the config's action vocabulary (",
+        "text vocab - pad_to_multiple_of) is ", cfg.action_vocab_size()));
+  }
+  if (cfg.action_dim() != kActionTokens) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("statistics have ", cfg.action_dim(), " action dimensions; OpenVLA decodes 7"));
+  }
+  p->pool_ = kv_cache::KvPool::Create(p->backend_.get(), options.kv_budget_bytes);
+  ModelInfo& info = p->info_;
+  info.model_dir = options.model_dir;
+  info.device = p->backend_->name();
+  info.dino_dim = cfg.dino.embed_dim;
+  info.siglip_dim = cfg.siglip.embed_dim;
+  info.llm_hidden = cfg.text.hidden_size;
+  info.llm_layers = cfg.text.num_hidden_layers;
+  info.llm_heads = cfg.text.num_attention_heads;
+  info.vocab = cfg.text.vocab_size;
+  info.action_dim = cfg.action_dim();
+  for (const auto& [k, v] : cfg.norm_stats) info.unnorm_keys.push_back(k);
+  return p;
+}
+
+absl::StatusOr<std::unique_ptr<Session>> Pipeline::NewSession(std::string_view instruction,
+                                                              std::string_view unnorm_key) {
+  ASSIGN_OR_RETURN(std::vector<int> ids, tokenizer_->OpenVlaPromptIds(instruction));
+  return NewSessionFromIds(std::move(ids), unnorm_key);
+}
+
+absl::StatusOr<std::unique_ptr<Session>> Pipeline::NewSessionFromIds(std::vector<int> ids,
+                                                                     std::string_view unnorm_key) {
+  const auto& cfg = model_->config();
+  std::string key(unnorm_key);
+  if (key.empty()) {
+    if (cfg.norm_stats.size() != 1) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "unnorm_key is required: the model holds statistics for ", cfg.norm_stats.size(),
+          " datasets (", absl::StrJoin(info_.unnorm_keys, ", "), ")"));
+    }
+    key = cfg.norm_stats.begin()->first;
+  } else if (!cfg.norm_stats.count(key)) {
+    return absl::InvalidArgumentError(absl::StrCat("unknown unnorm_key \"", key, "\"; known: ",
+                                                   absl::StrJoin(info_.unnorm_keys, ", ")));
+  }
+  const int n = OpenVlaModel::PromptLength(static_cast<int>(ids.size()));
+  if (n + kActionTokens > cfg.text.max_position_embeddings) {
+    return absl::InvalidArgumentError(absl::StrCat("instruction too long: the prompt needs ", n,
+                                                   " positions"));
+  }
+  auto s = std::make_unique<Session>();
+  s->prompt_ids = std::move(ids);
+  s->unnorm_key = key;
+  s->prompt_length = n;
+  const int kvd = cfg.text.num_key_value_heads * cfg.text.head_dim();
+  ASSIGN_OR_RETURN(s->kv, pool_->Acquire(cfg.text.num_hidden_layers, n + kActionTokens, kvd));
+  return s;
+}
+
+double Pipeline::FullPrefillFlops(int n) const {
+  const int L = model_->config().text.num_hidden_layers;
+  std::vector<int> rows(L, n);
+  std::vector<double> pairs(L, static_cast<double>(n) * (n + 1) / 2);
+  return PrefillFlops(model_->config().text, rows, pairs);
+}
+
+absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepResult> results,
+                            bool keep_logits) {
+  if (inputs.size() != results.size() || inputs.empty()) {
+    return absl::InvalidArgumentError("Step needs one result per input");
+  }
+  const auto& cfg = model_->config();
+  StepTimings tm;
+  auto t0 = std::chrono::steady_clock::now();
+  std::vector<std::vector<float>> pixels(inputs.size());
+  std::vector<const std::vector<float>*> px(inputs.size());
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    if (inputs[i].session == nullptr || inputs[i].rgb224 == nullptr) {
+      return absl::InvalidArgumentError("step input without session or image");
+    }
+    ASSIGN_OR_RETURN(pixels[i], NormalizeForTowers(*inputs[i].rgb224));
+    px[i] = &pixels[i];
+  }
+  tm.preprocess_ms = MsSince(t0);
+
+  t0 = std::chrono::steady_clock::now();
+  ASSIGN_OR_RETURN(Tensor visual, model_->EncodeImages(px));
+  RETURN_IF_ERROR(backend_->Synchronize());
+  tm.vision_ms = MsSince(t0);
+
+  t0 = std::chrono::steady_clock::now();
+  std::vector<PrefillItem> pre(inputs.size());
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    pre[i].kv = inputs[i].session->kv.get();
+    pre[i].visual = visual.RowSlice(i * kNumVisualTokens, (i + 1) * kNumVisualTokens);
+    pre[i].text_ids = inputs[i].session->prompt_ids;
+    pre[i].plan = inputs[i].plan;
+    pre[i].capture = inputs[i].capture;
+  }
+  RETURN_IF_ERROR(model_->Prefill(pre));
+  RETURN_IF_ERROR(backend_->Synchronize());
+  tm.prefill_ms = MsSince(t0);
+
+  t0 = std::chrono::steady_clock::now();
+  std::vector<DecodeItem> dec(inputs.size());
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    results[i].tokens[0] = pre[i].next_token;
+    dec[i].kv = pre[i].kv;
+  }
+  for (int k = 1; k < kActionTokens; ++k) {
+    for (size_t i = 0; i < inputs.size(); ++i) {
+      dec[i].token = results[i].tokens[k - 1];
+      dec[i].position = inputs[i].session->prompt_length + k - 1;
+    }
+    RETURN_IF_ERROR(model_->Decode(dec));
+    for (size_t i = 0; i < inputs.size(); ++i) results[i].tokens[k] = dec[i].next_token;
+  }
+  RETURN_IF_ERROR(backend_->Synchronize());
+  tm.decode_ms = MsSince(t0);
+
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    StepResult& r = results[i];
+    std::vector<double> norm(kActionTokens);
+    for (int k = 0; k < kActionTokens; ++k) {
+      norm[k] = TokenToNormalizedAction(r.tokens[k], cfg.action_vocab_size(), cfg.n_action_bins);
+      r.action_normalized[k] = norm[k];
+    }
+    ASSIGN_OR_RETURN(std::vector<double> act,
+                     UnnormalizeAction(norm, cfg.norm_stats.at(inputs[i].session->unnorm_key)));
+    std::copy(act.begin(), act.end(), r.action.begin());
+    if (keep_logits) r.prefill_logits = std::move(pre[i].last_logits);
+    r.stats = std::move(pre[i].stats);
+    r.tokens_per_layer = std::move(pre[i].tokens_per_layer);
+    r.prefill_flops = pre[i].flops;
+    r.full_prefill_flops = FullPrefillFlops(inputs[i].session->prompt_length);
+    r.timings = tm;
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace vla::openvla

@@ -1,0 +1,56 @@
+// A hand-written encoder for the subset of SentencePiece's `ModelProto` (sentencepiece_model.proto,
+// proto2) that a BPE tokenizer needs. No generated protobuf code is installed with the
+// SentencePiece package, so the wire format is written directly:
+//
+//   ModelProto      pieces = 1 (repeated SentencePiece), trainer_spec = 2, normalizer_spec = 3
+//   SentencePiece   piece = 1 (string), score = 2 (float), type = 3 (enum)
+//   TrainerSpec     model_type = 3 (BPE = 2), vocab_size = 4, byte_fallback = 35,
+//                   unk_id = 40, bos_id = 41, eos_id = 42, pad_id = 43
+//   NormalizerSpec  name = 1, add_dummy_prefix = 3, remove_extra_whitespaces = 4,
+//                   escape_whitespaces = 5
+//
+// The field numbers were checked against the descriptor of the model that
+// `SentencePieceTrainer::Train` writes (protoc --decode_raw); tests load the result with
+// `SentencePieceProcessor`.
+#pragma once
+
+#include <string>
+#include <vector>
+
+namespace vla::tools {
+
+// ModelProto.SentencePiece.Type values.
+enum class SpPieceType : int {
+  kNormal = 1,
+  kUnknown = 2,
+  kControl = 3,
+  kUserDefined = 4,
+  kUnused = 5,
+  kByte = 6,
+};
+
+struct SpPiece {
+  std::string piece;  // UTF-8, non-empty; byte pieces are spelled "<0xAB>"
+  float score = 0.0f;
+  SpPieceType type = SpPieceType::kNormal;
+};
+
+// What the encoder writes. Every field is written explicitly (also when equal to the proto
+// default) so the model does not depend on the reader's defaults.
+struct SpModel {
+  std::vector<SpPiece> pieces;  // piece id = index
+  bool byte_fallback = true;
+  int unk_id = 0;
+  int bos_id = 1;
+  int eos_id = 2;
+  int pad_id = -1;
+  std::string normalizer_name = "identity";
+  bool add_dummy_prefix = true;
+  bool remove_extra_whitespaces = false;
+  bool escape_whitespaces = true;
+};
+
+// Serializes a BPE ModelProto (TrainerSpec.model_type = BPE, vocab_size = pieces.size()).
+std::string SerializeBpeModelProto(const SpModel& model);
+
+}  // namespace vla::tools

@@ -1,0 +1,458 @@
+#include "server/engine_worker.h"
+
+#include <algorithm>
+#include <cstdio>
+#include <optional>
+#include <random>
+#include <set>
+
+#include "absl/strings/str_cat.h"
+#include "selection/token_plan.h"
+
+namespace vla::server {
+namespace {
+
+double MsBetween(EngineWorker::Clock::time_point a, EngineWorker::Clock::time_point b) {
+  return std::chrono::duration<double, std::milli>(b - a).count();
+}
+
+}  // namespace
+
+std::string NewSessionId() {
+  static thread_local std::mt19937_64 gen([] {
+    std::random_device rd;
+    std::seed_seq seq{rd(), rd(), rd(), rd(), rd(), rd(), rd(), rd()};
+    return std::mt19937_64(seq);
+  }());
+  char buf[33];
+  std::snprintf(buf, sizeof(buf), "%016llx%016llx", static_cast<unsigned long long>(gen()),
+                static_cast<unsigned long long>(gen()));
+  return buf;
+}
+
+bool IsValidSessionId(const std::string& id) {
+  if (id.size() != 32) return false;
+  return std::all_of(id.begin(), id.end(),
+                     [](char c) { return (c >= '0' && c <= '9') || (c >= 'a' && c <= 'f'); });
+}
+
+enum class SessionState { kCreated, kRunning, kEnded };
+
+struct EngineWorker::SessionRecord {
+  std::string id;
+  EpisodeConfig config;
+  SessionState state = SessionState::kCreated;
+  std::unique_ptr<openvla::Session> engine;
+  int next_t = 0;
+  bool force_full = false;  // the cache may be inconsistent (a failed step): recompute fully
+  std::optional<StepReply> last_reply;
+  openvla::RgbImage prev_frame;
+  bool have_prev = false;
+  openvla::AttentionStats prev_stats;
+  std::vector<double> prev_entropies;
+  std::array<int, 256> reuse_age{};
+  Clock::time_point last_used;
+  // Episode summary.
+  double sum_reuse_ratio = 0, sum_prefill = 0, sum_full = 0, sum_ms = 0;
+};
+
+struct EngineWorker::Job {
+  enum Kind { kStart, kStep, kPredict, kEnd } kind;
+  EpisodeConfig config;
+  std::string session_id;
+  int timestep = 0;
+  openvla::RgbImage frame;
+  double decode_image_ms = 0;
+  Clock::time_point received;
+  Callback<StartReply> start_done;
+  Callback<StepReply> step_done;
+  Callback<EndReply> end_done;
+  // Filled while a step runs.
+  SessionRecord* record = nullptr;
+  std::unique_ptr<SessionRecord> temp;  // Predict: a session for this call only
+  selection::TokenPlan plan;
+  openvla::ReusePlan reuse;
+  openvla::AttentionCapture capture;
+  double selection_ms = 0;
+  double queue_ms = 0;
+
+  void Fail(const absl::Status& s) {
+    switch (kind) {
+      case kStart: start_done(s); break;
+      case kStep:
+      case kPredict: step_done(s); break;
+      case kEnd: end_done(s); break;
+    }
+  }
+};
+
+EngineWorker::EngineWorker(WorkerOptions options, std::unique_ptr<openvla::Pipeline> pipeline,
+                           Metrics* metrics)
+    : options_(options), pipeline_(std::move(pipeline)), metrics_(metrics) {}
+
+EngineWorker::~EngineWorker() { Stop(); }
+
+void EngineWorker::Start() {
+  thread_ = std::thread([this] { Run(); });
+}
+
+void EngineWorker::Stop() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (stopping_ && !thread_.joinable()) return;
+    stopping_ = true;
+  }
+  cv_.notify_all();
+  if (thread_.joinable()) thread_.join();
+}
+
+void EngineWorker::Enqueue(std::unique_ptr<Job> job) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (!stopping_) {
+      queue_.push_back(std::move(job));
+      cv_.notify_one();
+      return;
+    }
+  }
+  job->Fail(absl::UnavailableError("server is draining; no new work is accepted"));
+}
+
+void EngineWorker::SubmitStart(EpisodeConfig config, Callback<StartReply> done) {
+  auto job = std::make_unique<Job>();
+  job->kind = Job::kStart;
+  job->config = std::move(config);
+  job->start_done = std::move(done);
+  Enqueue(std::move(job));
+}
+
+void EngineWorker::SubmitStep(std::string session_id, int timestep, openvla::RgbImage frame,
+                              double decode_image_ms, Clock::time_point received,
+                              Callback<StepReply> done) {
+  auto job = std::make_unique<Job>();
+  job->kind = Job::kStep;
+  job->session_id = std::move(session_id);
+  job->timestep = timestep;
+  job->frame = std::move(frame);
+  job->decode_image_ms = decode_image_ms;
+  job->received = received;
+  job->step_done = std::move(done);
+  Enqueue(std::move(job));
+}
+
+void EngineWorker::SubmitPredict(std::string instruction, std::string unnorm_key,
+                                 openvla::RgbImage frame, double decode_image_ms,
+                                 Clock::time_point received, Callback<StepReply> done) {
+  auto job = std::make_unique<Job>();
+  job->kind = Job::kPredict;
+  job->config.instruction = std::move(instruction);
+  job->config.unnorm_key = std::move(unnorm_key);
+  job->config.policy = selection::PolicyKind::kNone;
+  job->frame = std::move(frame);
+  job->decode_image_ms = decode_image_ms;
+  job->received = received;
+  job->step_done = std::move(done);
+  Enqueue(std::move(job));
+}
+
+void EngineWorker::SubmitEnd(std::string session_id, Callback<EndReply> done) {
+  auto job = std::make_unique<Job>();
+  job->kind = Job::kEnd;
+  job->session_id = std::move(session_id);
+  job->end_done = std::move(done);
+  Enqueue(std::move(job));
+}
+
+void EngineWorker::Run() {
+  while (true) {
+    std::deque<std::unique_ptr<Job>> jobs;
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      cv_.wait_for(lock, std::chrono::seconds(1), [this] { return stopping_ || !queue_.empty(); });
+      jobs.swap(queue_);
+      if (jobs.empty() && stopping_) break;
+    }
+    Expire();
+    Process(jobs);
+  }
+}
+
+void EngineWorker::Process(std::deque<std::unique_ptr<Job>>& jobs) {
+  while (!jobs.empty()) {
+    // Non-step jobs run in arrival order; consecutive steps of distinct sessions form a batch.
+    std::vector<Job*> batch;
+    std::set<std::string> in_batch;
+    std::vector<std::unique_ptr<Job>> owned;
+    while (!jobs.empty()) {
+      Job& j = *jobs.front();
+      const bool step = j.kind == Job::kStep || j.kind == Job::kPredict;
+      if (!step) {
+        if (!batch.empty()) break;
+        if (j.kind == Job::kStart) RunStart(j);
+        if (j.kind == Job::kEnd) RunEnd(j);
+        jobs.pop_front();
+        continue;
+      }
+      if (static_cast<int>(batch.size()) >= options_.max_batch) break;
+      if (j.kind == Job::kStep && in_batch.count(j.session_id)) break;
+      in_batch.insert(j.session_id);
+      owned.push_back(std::move(jobs.front()));
+      jobs.pop_front();
+      batch.push_back(owned.back().get());
+    }
+    if (!batch.empty()) RunSteps(batch);
+  }
+  UpdateGauges();
+}
+
+void EngineWorker::RunStart(Job& job) {
+  EpisodeConfig& c = job.config;
+  if (static_cast<int>(sessions_.size()) >= options_.max_sessions) {
+    return job.Fail(absl::ResourceExhaustedError(
+        absl::StrCat("session limit of ", options_.max_sessions, " live sessions reached")));
+  }
+  if (absl::Status s = selection::ValidatePolicyParams(c.policy, c.params); !s.ok()) {
+    return job.Fail(absl::InvalidArgumentError(absl::StrCat("reuse params: ", s.message())));
+  }
+  std::string id = c.session_id;
+  if (id.empty()) {
+    do {
+      id = NewSessionId();
+    } while (sessions_.count(id));
+  } else if (!IsValidSessionId(id)) {
+    return job.Fail(absl::InvalidArgumentError(
+        "session_id must be 32 lowercase hex characters (or empty to let the server choose)"));
+  } else if (sessions_.count(id)) {
+    return job.Fail(absl::AlreadyExistsError(absl::StrCat("session ", id, " already exists")));
+  }
+  auto engine = pipeline_->NewSession(c.instruction, c.unnorm_key);
+  if (!engine.ok()) return job.Fail(engine.status());
+  auto rec = std::make_unique<SessionRecord>();
+  rec->id = id;
+  rec->config = c;
+  rec->engine = std::move(*engine);
+  rec->last_used = Clock::now();
+  StartReply reply;
+  reply.session_id = id;
+  reply.prompt_length = rec->engine->prompt_length;
+  reply.text_tokens = rec->engine->prompt_length - 1 - openvla::kNumVisualTokens;
+  reply.policy = c.policy;
+  reply.params = c.params;
+  reply.max_reuse_age = c.max_reuse_age;
+  reply.ttl_seconds = static_cast<double>(options_.session_ttl.count());
+  reply.unnorm_key = rec->engine->unnorm_key;
+  sessions_[id] = std::move(rec);
+  if (metrics_) metrics_->SessionEvent("started");
+  job.start_done(std::move(reply));
+}
+
+void EngineWorker::RunEnd(Job& job) {
+  auto it = sessions_.find(job.session_id);
+  if (it == sessions_.end()) {
+    return job.Fail(expired_.count(job.session_id)
+                        ? absl::NotFoundError(absl::StrCat("session ", job.session_id, " expired"))
+                        : absl::NotFoundError(absl::StrCat("unknown session ", job.session_id)));
+  }
+  SessionRecord& r = *it->second;
+  EndReply reply;
+  reply.session_id = r.id;
+  reply.steps = r.next_t;
+  if (r.next_t > 0) {
+    reply.mean_reuse_ratio = r.sum_reuse_ratio / r.next_t;
+    reply.mean_step_ms = r.sum_ms / r.next_t;
+  }
+  reply.total_prefill_flops = r.sum_prefill;
+  reply.total_full_prefill_flops = r.sum_full;
+  sessions_.erase(it);
+  if (metrics_) metrics_->SessionEvent("ended");
+  job.end_done(std::move(reply));
+}
+
+void EngineWorker::Expire() {
+  const auto now = Clock::now();
+  for (auto it = sessions_.begin(); it != sessions_.end();) {
+    if (now - it->second->last_used > options_.session_ttl) {
+      expired_[it->first] = now;
+      it = sessions_.erase(it);
+      if (metrics_) metrics_->SessionEvent("expired");
+    } else {
+      ++it;
+    }
+  }
+  // Remember expired ids for one more TTL so that their error says "expired".
+  for (auto it = expired_.begin(); it != expired_.end();) {
+    it = now - it->second > options_.session_ttl ? expired_.erase(it) : std::next(it);
+  }
+}
+
+void EngineWorker::UpdateGauges() {
+  if (!metrics_) return;
+  metrics_->SetSessionsActive(static_cast<double>(sessions_.size()));
+  metrics_->SetKvBytes(static_cast<double>(pipeline_->kv_pool().used_bytes()),
+                       static_cast<double>(pipeline_->kv_pool().budget_bytes()));
+}
+
+void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
+  const auto t_start = Clock::now();
+  const int num_layers = pipeline_->info().llm_layers;
+  std::vector<Job*> ready;
+  for (Job* job : jobs) {
+    job->queue_ms = MsBetween(job->received, t_start);
+    SessionRecord* rec = nullptr;
+    if (job->kind == Job::kPredict) {
+      auto engine = pipeline_->NewSession(job->config.instruction, job->config.unnorm_key);
+      if (!engine.ok()) {
+        job->Fail(engine.status());
+        continue;
+      }
+      job->temp = std::make_unique<SessionRecord>();
+      job->temp->engine = std::move(*engine);
+      job->temp->config = job->config;
+      rec = job->temp.get();
+    } else {
+      auto it = sessions_.find(job->session_id);
+      if (it == sessions_.end()) {
+        job->Fail(expired_.count(job->session_id)
+                      ? absl::NotFoundError(absl::StrCat("session ", job->session_id, " expired"))
+                      : absl::NotFoundError(absl::StrCat("unknown session ", job->session_id)));
+        continue;
+      }
+      rec = it->second.get();
+      rec->last_used = t_start;
+      if (rec->state == SessionState::kEnded) {
+        job->Fail(absl::FailedPreconditionError(absl::StrCat("session ", rec->id, " has ended")));
+        continue;
+      }
+      if (rec->last_reply && job->timestep == rec->next_t - 1) {
+        job->step_done(*rec->last_reply);  // a retry: the stored reply, unchanged
+        continue;
+      }
+      if (job->timestep != rec->next_t) {
+        job->Fail(absl::FailedPreconditionError(absl::StrCat(
+            "timestep ", job->timestep, " out of order: session ", rec->id, " expects ",
+            rec->next_t, rec->next_t > 0 ? absl::StrCat(" (or ", rec->next_t - 1, " to retry)") : "")));
+        continue;
+      }
+    }
+    job->record = rec;
+    // Selection: pure functions over the frames and the previous step's statistics.
+    const auto t_sel = Clock::now();
+    const EpisodeConfig& cfg = rec->config;
+    selection::StepInputs in;
+    in.t = rec->force_full ? 0 : rec->next_t;
+    if (rec->have_prev) in.prev_rgb = rec->prev_frame.pixels;
+    in.cur_rgb = job->frame.pixels;
+    in.num_layers = num_layers;
+    in.num_text = rec->engine->prompt_length - 1 - openvla::kNumVisualTokens;
+    in.mean_text_to_vision = rec->prev_stats.text_to_vision_mean;
+    for (size_t i = 0; i < rec->prev_stats.layers.size(); ++i) {
+      in.layer_text_to_vision.push_back({rec->prev_stats.layers[i], rec->prev_stats.layer_text_to_vision[i]});
+    }
+    in.layer_entropies = rec->prev_entropies;
+    auto plan = selection::MakeTokenPlan(cfg.policy, cfg.params, in);
+    if (!plan.ok()) {
+      job->Fail(absl::InternalError(absl::StrCat("selection failed: ", plan.status().message())));
+      continue;
+    }
+    job->plan = std::move(*plan);
+    // Staleness cap: a token reused for max_reuse_age consecutive steps is recomputed.
+    if (cfg.max_reuse_age > 0) {
+      for (int i = 0; i < 256; ++i) {
+        if (job->plan.skip_from[i] != selection::kNever &&
+            job->plan.mode[i] == selection::SkipMode::kReuse && rec->reuse_age[i] >= cfg.max_reuse_age) {
+          job->plan.skip_from[i] = selection::kNever;
+        }
+      }
+    }
+    if (!job->plan.IsFull() || job->plan.NumSkipped() > 0) {
+      job->reuse.stop_layer.assign(job->plan.skip_from.begin(), job->plan.skip_from.end());
+      job->reuse.drop.resize(256);
+      for (int i = 0; i < 256; ++i) job->reuse.drop[i] = job->plan.mode[i] == selection::SkipMode::kDrop;
+    }
+    const auto req = selection::RequiredStatistics(cfg.policy, cfg.params, num_layers);
+    job->capture.text_to_vision_mean = req.mean_text_to_vision;
+    job->capture.layers = req.layers;
+    job->capture.layer_entropy = req.layer_entropies;
+    job->selection_ms = MsBetween(t_sel, Clock::now());
+    ready.push_back(job);
+  }
+  if (ready.empty()) return;
+
+  std::vector<openvla::StepInput> inputs(ready.size());
+  std::vector<openvla::StepResult> results(ready.size());
+  for (size_t i = 0; i < ready.size(); ++i) {
+    inputs[i].session = ready[i]->record->engine.get();
+    inputs[i].rgb224 = &ready[i]->frame;
+    inputs[i].plan = ready[i]->reuse.empty() ? nullptr : &ready[i]->reuse;
+    inputs[i].capture = &ready[i]->capture;
+  }
+  absl::Status s = pipeline_->Step(inputs, results);
+  if (!s.ok()) {
+    for (Job* job : ready) {
+      job->record->force_full = true;  // the KV cache may be partly overwritten
+      job->Fail(s);
+    }
+    return;
+  }
+  const auto t_end = Clock::now();
+  for (size_t i = 0; i < ready.size(); ++i) {
+    Job& job = *ready[i];
+    SessionRecord& rec = *job.record;
+    const openvla::StepResult& r = results[i];
+    StepReply reply;
+    reply.session_id = rec.id;
+    reply.timestep = job.timestep;
+    for (int k = 0; k < 7; ++k) {
+      reply.action[k] = static_cast<float>(r.action[k]);
+      reply.tokens[k] = r.tokens[k];
+    }
+    for (int t = 0; t < 256; ++t) {
+      if (job.plan.skip_from[t] != selection::kNever) reply.reused_indices.push_back(t);
+    }
+    reply.reused = static_cast<int>(reply.reused_indices.size());
+    reply.recomputed = 256 - reply.reused;
+    reply.important_indices = job.plan.diagnostics.important_set;
+    std::sort(reply.important_indices.begin(), reply.important_indices.end());
+    reply.static_indices = job.plan.diagnostics.static_set;
+    std::sort(reply.static_indices.begin(), reply.static_indices.end());
+    reply.important = static_cast<int>(reply.important_indices.size());
+    reply.static_count = static_cast<int>(reply.static_indices.size());
+    reply.prefill_flops = r.prefill_flops;
+    reply.full_prefill_flops = r.full_prefill_flops;
+    auto& d = reply.durations_ms;
+    d["queue"] = job.queue_ms;
+    d["decode_image"] = job.decode_image_ms;
+    d["selection"] = job.selection_ms;
+    d["vision"] = r.timings.preprocess_ms + r.timings.vision_ms;
+    d["prefill"] = r.timings.prefill_ms;
+    d["decode"] = r.timings.decode_ms;
+    d["total"] = MsBetween(job.received, t_end);
+    if (metrics_) {
+      for (const auto& [stage, ms] : d) metrics_->ObserveStage(stage, ms / 1000.0);
+      metrics_->ObserveStep(std::string(selection::PolicyName(rec.config.policy)), reply.reused,
+                            reply.recomputed, reply.prefill_flops);
+    }
+    if (job.kind == Job::kStep) {
+      for (int t = 0; t < 256; ++t) {
+        const bool reused = job.plan.skip_from[t] != selection::kNever &&
+                            job.plan.mode[t] == selection::SkipMode::kReuse;
+        rec.reuse_age[t] = reused ? rec.reuse_age[t] + 1 : 0;
+      }
+      rec.prev_frame = std::move(job.frame);
+      rec.have_prev = true;
+      rec.prev_stats = r.stats;
+      rec.prev_entropies.assign(r.stats.layer_entropy.begin(), r.stats.layer_entropy.end());
+      rec.next_t++;
+      rec.state = SessionState::kRunning;
+      rec.force_full = false;
+      rec.sum_reuse_ratio += reply.reused / 256.0;
+      rec.sum_prefill += reply.prefill_flops;
+      rec.sum_full += reply.full_prefill_flops;
+      rec.sum_ms += d["total"];
+      rec.last_reply = reply;
+    }
+    job.step_done(std::move(reply));
+  }
+}
+
+}  // namespace vla::server

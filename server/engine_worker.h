@@ -1,0 +1,83 @@
+// The engine thread: owns the Pipeline (and so the backend) and every session's state. gRPC
+// reactors submit jobs with a completion callback and return at once; the worker batches the
+// Steps that are waiting (distinct sessions, up to max_batch) into one Pipeline::Step.
+//
+// Callbacks run on the engine thread and must not block.
+#pragma once
+
+#include <chrono>
+#include <condition_variable>
+#include <deque>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <thread>
+
+#include "absl/status/statusor.h"
+#include "engine/openvla/pipeline.h"
+#include "server/episode_types.h"
+#include "server/metrics.h"
+
+namespace vla::server {
+
+struct WorkerOptions {
+  int max_batch = 8;
+  std::chrono::seconds session_ttl{600};
+  int max_sessions = 1024;
+  selection::PolicyKind default_policy = selection::PolicyKind::kInfoEntropy;
+};
+
+class EngineWorker {
+ public:
+  using Clock = std::chrono::steady_clock;
+  template <typename T>
+  using Callback = std::function<void(absl::StatusOr<T>)>;
+
+  EngineWorker(WorkerOptions options, std::unique_ptr<openvla::Pipeline> pipeline, Metrics* metrics);
+  ~EngineWorker();  // stops the thread; pending jobs get UNAVAILABLE
+
+  const openvla::ModelInfo& model_info() const { return pipeline_->info(); }
+  const WorkerOptions& options() const { return options_; }
+
+  void Start();
+  // Refuses new jobs (UNAVAILABLE), finishes the queued ones, joins the thread.
+  void Stop();
+
+  void SubmitStart(EpisodeConfig config, Callback<StartReply> done);
+  // `frame` is already 224x224. `received` is when the RPC arrived (for the queue/total stages).
+  void SubmitStep(std::string session_id, int timestep, openvla::RgbImage frame,
+                  double decode_image_ms, Clock::time_point received, Callback<StepReply> done);
+  void SubmitPredict(std::string instruction, std::string unnorm_key, openvla::RgbImage frame,
+                     double decode_image_ms, Clock::time_point received, Callback<StepReply> done);
+  void SubmitEnd(std::string session_id, Callback<EndReply> done);
+
+ private:
+  struct SessionRecord;
+  struct Job;
+  void Run();
+  void Enqueue(std::unique_ptr<Job> job);
+  void Process(std::deque<std::unique_ptr<Job>>& jobs);
+  void RunStart(Job& job);
+  void RunEnd(Job& job);
+  void RunSteps(std::vector<Job*>& steps);
+  void Expire();
+  void UpdateGauges();
+
+  WorkerOptions options_;
+  std::unique_ptr<openvla::Pipeline> pipeline_;
+  Metrics* metrics_;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::deque<std::unique_ptr<Job>> queue_;
+  bool stopping_ = false;
+  std::thread thread_;
+  // Engine-thread state.
+  std::map<std::string, std::unique_ptr<SessionRecord>> sessions_;
+  std::map<std::string, Clock::time_point> expired_;  // recently expired ids, for the message
+};
+
+// 32 lowercase hex characters from a cryptographically seeded generator.
+std::string NewSessionId();
+bool IsValidSessionId(const std::string& id);
+
+}  // namespace vla::server

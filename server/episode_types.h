@@ -1,0 +1,55 @@
+// Plain request/reply structs between the gRPC layer and the engine worker. No protobuf types
+// below this line: server/policy_service.cc converts.
+#pragma once
+
+#include <array>
+#include <cstdint>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "engine/openvla/preprocess.h"
+#include "selection/policy.h"
+
+namespace vla::server {
+
+struct EpisodeConfig {
+  std::string instruction;
+  std::string unnorm_key;   // may be empty: the model's only key
+  std::string session_id;   // may be empty: the server picks one
+  selection::PolicyKind policy = selection::PolicyKind::kInfoEntropy;
+  selection::PolicyParams params;
+  int max_reuse_age = 0;    // 0: no cap
+};
+
+struct StartReply {
+  std::string session_id;
+  int prompt_length = 0;
+  int text_tokens = 0;
+  selection::PolicyKind policy = selection::PolicyKind::kNone;
+  selection::PolicyParams params;
+  int max_reuse_age = 0;
+  double ttl_seconds = 0;
+  std::string unnorm_key;
+};
+
+struct StepReply {
+  std::string session_id;
+  int timestep = 0;
+  std::array<float, 7> action{};
+  std::array<int, 7> tokens{};
+  int reused = 0, recomputed = 256, important = 0, static_count = 0;
+  double prefill_flops = 0, full_prefill_flops = 0;
+  std::map<std::string, double> durations_ms;
+  std::vector<int> reused_indices, important_indices, static_indices;
+};
+
+struct EndReply {
+  std::string session_id;
+  int steps = 0;
+  double mean_reuse_ratio = 0;
+  double total_prefill_flops = 0, total_full_prefill_flops = 0;
+  double mean_step_ms = 0;
+};
+
+}  // namespace vla::server

@@ -1,0 +1,135 @@
+// vla-server: the OpenVLA policy server. Parses flags into config structs (no library reads a
+// flag), loads the model, serves gRPC + health + reflection, and Prometheus metrics.
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
+
+#include <csignal>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <thread>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/str_cat.h"
+#include "engine/backend.h"
+#include "engine/openvla/pipeline.h"
+#include "server/engine_worker.h"
+#include "server/metrics.h"
+#include "server/policy_service.h"
+
+#ifndef VLA_DEFAULT_MODEL_DIR
+#define VLA_DEFAULT_MODEL_DIR "models/openvla-tiny"
+#endif
+
+ABSL_FLAG(std::string, model, VLA_DEFAULT_MODEL_DIR,
+          "checkpoint directory (HF OpenVLA format); default: the embedded tiny model");
+ABSL_FLAG(std::string, listen, "127.0.0.1:50051", "gRPC address HOST:PORT (port 0 picks one)");
+ABSL_FLAG(std::string, metrics_listen, "127.0.0.1:9464",
+          "Prometheus /metrics address HOST:PORT (port 0 picks one; empty disables)");
+ABSL_FLAG(std::string, device, "auto", "auto|cpu|cuda[:N]");
+ABSL_FLAG(int64_t, max_receive_message_bytes, 8 << 20, "largest accepted request message");
+ABSL_FLAG(int, max_image_side, 4096, "largest accepted image width or height, in pixels");
+ABSL_FLAG(int64_t, max_image_pixels, 4096LL * 4096, "largest accepted image width*height");
+ABSL_FLAG(int64_t, kv_cache_budget_bytes, 8LL << 30, "byte budget of all sessions' KV caches");
+ABSL_FLAG(int, max_sessions, 1024, "largest number of live sessions");
+ABSL_FLAG(int, session_ttl_seconds, 600, "idle time after which a session expires");
+ABSL_FLAG(int, max_batch, 8, "most Steps of distinct sessions run as one batch");
+ABSL_FLAG(std::string, default_policy, "infoentropy", "policy when a request leaves it unset");
+ABSL_FLAG(std::string, ready_file, "",
+          "when serving, write {\"grpc\": HOST:PORT, \"metrics\": HOST:PORT} to this file");
+
+namespace {
+
+std::atomic<bool> g_stop{false};
+void OnSignal(int) { g_stop = true; }
+
+absl::StatusOr<std::unique_ptr<vla::Backend>> MakeBackend(const std::string& device) {
+  if (device == "cpu" || device == "auto") return vla::MakeCpuBackend();
+  if (device.rfind("cuda", 0) == 0) {
+    return absl::UnimplementedError(
+        absl::StrCat("--device=", device, ": this build has no CUDA backend yet; use cpu"));
+  }
+  return absl::InvalidArgumentError(absl::StrCat("--device=", device, ": expected auto|cpu|cuda[:N]"));
+}
+
+int Fail(const absl::Status& s) {
+  std::fprintf(stderr, "vla-server: %s\n", std::string(s.ToString()).c_str());
+  return 1;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("vla-server --model=DIR --listen=HOST:PORT --metrics_listen=HOST:PORT");
+  absl::ParseCommandLine(argc, argv);
+  std::signal(SIGINT, OnSignal);
+  std::signal(SIGTERM, OnSignal);
+
+  auto policy = vla::selection::ParsePolicyKind(absl::GetFlag(FLAGS_default_policy));
+  if (!policy.ok()) return Fail(policy.status());
+  auto backend = MakeBackend(absl::GetFlag(FLAGS_device));
+  if (!backend.ok()) return Fail(backend.status());
+
+  vla::openvla::PipelineOptions popts;
+  popts.model_dir = absl::GetFlag(FLAGS_model);
+  popts.kv_budget_bytes = absl::GetFlag(FLAGS_kv_cache_budget_bytes);
+  auto pipeline = vla::openvla::Pipeline::Create(popts, std::move(*backend));
+  if (!pipeline.ok()) return Fail(pipeline.status());
+
+  vla::server::Metrics metrics;
+  const std::string metrics_listen = absl::GetFlag(FLAGS_metrics_listen);
+  if (!metrics_listen.empty()) {
+    if (absl::Status s = metrics.Serve(metrics_listen); !s.ok()) return Fail(s);
+  }
+  metrics.SetModelInfo(std::filesystem::path(popts.model_dir).filename().string(),
+                       (*pipeline)->info().device);
+
+  vla::server::WorkerOptions wopts;
+  wopts.max_batch = std::max(1, absl::GetFlag(FLAGS_max_batch));
+  wopts.session_ttl = std::chrono::seconds(absl::GetFlag(FLAGS_session_ttl_seconds));
+  wopts.max_sessions = absl::GetFlag(FLAGS_max_sessions);
+  wopts.default_policy = *policy;
+  vla::server::EngineWorker worker(wopts, std::move(*pipeline), &metrics);
+  worker.Start();
+
+  vla::server::ServiceOptions sopts;
+  sopts.image_limits.max_side = absl::GetFlag(FLAGS_max_image_side);
+  sopts.image_limits.max_pixels = absl::GetFlag(FLAGS_max_image_pixels);
+  sopts.model_name = std::filesystem::path(popts.model_dir).filename().string();
+  vla::server::PolicyServiceImpl service(sopts, &worker, &metrics);
+
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  int bound_port = 0;
+  const std::string listen = absl::GetFlag(FLAGS_listen);
+  builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &bound_port);
+  builder.SetMaxReceiveMessageSize(static_cast<int>(absl::GetFlag(FLAGS_max_receive_message_bytes)));
+  // Request decompression is off: a compressed request could expand past the size limit.
+  builder.AddChannelArgument(GRPC_ARG_ENABLE_PER_MESSAGE_DECOMPRESSION, 0);
+  builder.RegisterService(&service);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (server == nullptr || bound_port == 0) {
+    return Fail(absl::UnavailableError(absl::StrCat("cannot listen on ", listen)));
+  }
+  const std::string grpc_addr = absl::StrCat(listen.substr(0, listen.rfind(':')), ":", bound_port);
+  std::fprintf(stderr, "vla-server: serving %s on %s (model %s, device %s), metrics on %s\n",
+               "vla.v1.PolicyService", grpc_addr.c_str(), popts.model_dir.c_str(),
+               worker.model_info().device.c_str(), metrics.bound_address().c_str());
+  const std::string ready = absl::GetFlag(FLAGS_ready_file);
+  if (!ready.empty()) {
+    const std::string tmp = ready + ".tmp";
+    std::ofstream(tmp) << "{\"grpc\": \"" << grpc_addr << "\", \"metrics\": \""
+                       << metrics.bound_address() << "\"}\n";
+    std::filesystem::rename(tmp, ready);
+  }
+  while (!g_stop) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  std::fprintf(stderr, "vla-server: draining\n");
+  server->GetHealthCheckService()->SetServingStatus(false);
+  worker.Stop();  // queued jobs finish; new ones get UNAVAILABLE
+  server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));
+  return 0;
+}

@@ -1,0 +1,65 @@
+// The gRPC PolicyService (callback API). Reactors validate and convert requests into plain
+// structs, decode images, submit to the EngineWorker and return without blocking; the worker's
+// callbacks finish the RPCs. Protobuf types stop here.
+#pragma once
+
+#include <memory>
+
+#include "server/engine_worker.h"
+#include "server/image_decoder.h"
+#include "server/metrics.h"
+#include "vla/v1/policy.grpc.pb.h"
+
+namespace vla::server {
+
+struct ServiceOptions {
+  ImageLimits image_limits;
+  std::string model_name = "openvla";
+};
+
+class PolicyServiceImpl final : public vla::v1::PolicyService::CallbackService {
+ public:
+  PolicyServiceImpl(ServiceOptions options, EngineWorker* worker, Metrics* metrics);
+
+  grpc::ServerUnaryReactor* GetModelInfo(grpc::CallbackServerContext* ctx,
+                                         const vla::v1::GetModelInfoRequest* req,
+                                         vla::v1::GetModelInfoResponse* resp) override;
+  grpc::ServerUnaryReactor* Predict(grpc::CallbackServerContext* ctx,
+                                    const vla::v1::PredictRequest* req,
+                                    vla::v1::PredictResponse* resp) override;
+  grpc::ServerUnaryReactor* StartEpisode(grpc::CallbackServerContext* ctx,
+                                         const vla::v1::StartEpisodeRequest* req,
+                                         vla::v1::StartEpisodeResponse* resp) override;
+  grpc::ServerUnaryReactor* Step(grpc::CallbackServerContext* ctx,
+                                 const vla::v1::StepRequest* req,
+                                 vla::v1::StepResponse* resp) override;
+  grpc::ServerUnaryReactor* EndEpisode(grpc::CallbackServerContext* ctx,
+                                       const vla::v1::EndEpisodeRequest* req,
+                                       vla::v1::EndEpisodeResponse* resp) override;
+  grpc::ServerBidiReactor<vla::v1::StreamEpisodeRequest, vla::v1::StreamEpisodeResponse>*
+  StreamEpisode(grpc::CallbackServerContext* ctx) override;
+
+  // Shared by the unary and streaming paths.
+  absl::StatusOr<EpisodeConfig> ToEpisodeConfig(const vla::v1::StartEpisodeRequest& req) const;
+  absl::StatusOr<openvla::RgbImage> ToFrame(const vla::v1::Image& image, double* decode_ms) const;
+  EngineWorker* worker() const { return worker_; }
+  Metrics* metrics() const { return metrics_; }
+
+ private:
+  ServiceOptions options_;
+  EngineWorker* worker_;
+  Metrics* metrics_;
+};
+
+// absl::Status → grpc::Status (same code, same message).
+grpc::Status ToGrpcStatus(const absl::Status& s);
+// Records the request metric and logs one line for a failed RPC.
+void FinishRpc(grpc::ServerUnaryReactor* reactor, const char* rpc, const absl::Status& s,
+               Metrics* metrics);
+
+void FillStartResponse(const StartReply& r, vla::v1::StartEpisodeResponse* out);
+void FillStepResponse(const StepReply& r, vla::v1::StepResponse* out);
+void FillParams(selection::PolicyKind kind, const selection::PolicyParams& p, int max_reuse_age,
+                vla::v1::ReuseParams* out);
+
+}  // namespace vla::server

@@ -1,0 +1,35 @@
+# Test executables are built from the files found in each test folder, so a new test file needs
+# no edit here. ctest runs every GoogleTest case (gtest_discover_tests) and the e2e scripts.
+include(GoogleTest)
+
+function(vla_add_gtest_dir name dir)
+  file(GLOB srcs CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/*.cc)
+  if(NOT srcs)
+    return()
+  endif()
+  add_executable(${name} ${srcs})
+  target_link_libraries(${name} PRIVATE ${ARGN} GTest::gtest GTest::gtest_main GTest::gmock)
+  target_compile_definitions(${name} PRIVATE
+    VLA_SOURCE_DIR="${CMAKE_SOURCE_DIR}" VLA_BINARY_DIR="${CMAKE_BINARY_DIR}"
+    VLA_DEFAULT_MODEL_DIR="${VLA_DEFAULT_MODEL_DIR}")
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600)
+endfunction()
+
+vla_add_gtest_dir(vla_selection_tests selection vla_selection)
+set(VLA_UNIT_LIBS vla_engine vla_selection PkgConfig::SENTENCEPIECE nlohmann_json::nlohmann_json)
+if(TARGET vla_tools_lib)
+  list(APPEND VLA_UNIT_LIBS vla_tools_lib)
+endif()
+vla_add_gtest_dir(vla_unit_tests unit ${VLA_UNIT_LIBS})
+vla_add_gtest_dir(vla_golden_tests golden vla_engine nlohmann_json::nlohmann_json)
+vla_add_gtest_dir(vla_ops_tests ops vla_engine)
+if(VLA_BUILD_SERVER)
+  vla_add_gtest_dir(vla_server_tests server vla_server_lib vla_client_lib)
+  vla_add_gtest_dir(vla_e2e_tests e2e vla_client_lib)
+  if(TARGET vla_e2e_tests)
+    add_dependencies(vla_e2e_tests vla-server vla-client vla_tiny_model)
+  endif()
+endif()
+if(TARGET vla_unit_tests)
+  add_dependencies(vla_unit_tests vla_tiny_model)
+endif()
