@@ -579,8 +579,18 @@ struct OpenVlaModel::Impl {
         Tensor kc = items[i].kv->k(l).RowSlice(0, p + 1), vc = items[i].kv->v(l).RowSlice(0, p + 1);
         be->Copy(k.RowSlice(i, i + 1), kc.RowSlice(p, p + 1));
         be->Copy(v.RowSlice(i, i + 1), vc.RowSlice(p, p + 1));
-        be->Attention(q.RowSlice(i, i + 1), std::span<const int32_t>(&pos[i], 1), kc, vc, {}, as,
-                      attn.RowSlice(i, i + 1));
+        std::vector<uint8_t> visible;
+        const ReusePlan* plan = items[i].plan;
+        if (plan != nullptr && !plan->empty()) {
+          for (int j = 0; j < kNumVisualTokens && j + 1 <= p; ++j) {
+            if (plan->drop[j] && plan->stop_layer[j] <= l) {
+              if (visible.empty()) visible.assign(p + 1, 1);
+              visible[j + 1] = 0;
+            }
+          }
+        }
+        be->Attention(q.RowSlice(i, i + 1), std::span<const int32_t>(&pos[i], 1), kc, vc, visible,
+                      as, attn.RowSlice(i, i + 1));
       }
       be->MatMul(attn, ly.wo, Tensor(), o);
       be->Add(x, o);

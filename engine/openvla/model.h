@@ -45,6 +45,9 @@ struct DecodeItem {
   int token = 0;     // input token
   int position = 0;  // its absolute position (prompt length + k)
   bool want_logits = false;
+  // The step's plan: visual tokens it dropped stay hidden from this pass's queries at the
+  // layers they were dropped from (null: every key visible).
+  const ReusePlan* plan = nullptr;
   // Outputs.
   int next_token = -1;
   std::vector<float> logits;  // filled when want_logits

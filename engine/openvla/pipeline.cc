@@ -136,6 +136,7 @@ absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepRes
   for (size_t i = 0; i < inputs.size(); ++i) {
     results[i].tokens[0] = pre[i].next_token;
     dec[i].kv = pre[i].kv;
+    dec[i].plan = inputs[i].plan;
   }
   for (int k = 1; k < kActionTokens; ++k) {
     for (size_t i = 0; i < inputs.size(); ++i) {
