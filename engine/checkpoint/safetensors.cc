@@ -190,6 +190,11 @@ absl::StatusOr<std::unique_ptr<Checkpoint>> Checkpoint::OpenDir(const std::strin
     return absl::NotFoundError(absl::StrCat("no model.safetensors or model.safetensors.index.json in ",
                                             dir));
   }
+  for (const std::string& f : shard_files) {  // every shard must exist before any is parsed
+    if (!fs::exists(fs::path(dir) / f)) {
+      return absl::NotFoundError(absl::StrCat("checkpoint shard ", f, " listed by the index is missing in ", dir));
+    }
+  }
   for (const std::string& f : shard_files) {
     ASSIGN_OR_RETURN(auto file, SafetensorsFile::Open((fs::path(dir) / f).string()));
     for (const auto& [name, view] : file->tensors()) {
