@@ -136,6 +136,21 @@ absl::StatusOr<VitTower> LoadTower(WeightLoader& wl, const std::string& prefix,
   return t;
 }
 
+// Key mask of one layer for a session's queries over keys [0, num_keys): the visual tokens the
+// plan drops at `layer` are hidden; empty (every key visible) when it drops none there. The
+// prefill and the decode passes of a step share it, so a dropped token stays out of both.
+std::vector<uint8_t> VisibleKeys(const ReusePlan* plan, int layer, int num_keys) {
+  std::vector<uint8_t> visible;
+  if (plan == nullptr || plan->empty()) return visible;
+  for (int j = 0; j < kNumVisualTokens && j + 1 < num_keys; ++j) {
+    if (plan->drop[j] && plan->stop_layer[j] <= layer) {
+      if (visible.empty()) visible.assign(num_keys, 1);
+      visible[j + 1] = 0;
+    }
+  }
+  return visible;
+}
+
 }  // namespace
 
 double PrefillFlops(const checkpoint::LlamaConfig& c, std::span<const int> rows_per_layer,
@@ -402,18 +417,7 @@ struct OpenVlaModel::Impl {
         Tensor kc = it.kv->k(l).RowSlice(0, n), vc = it.kv->v(l).RowSlice(0, n);
         be->ScatterRows(k.RowSlice(begin, end), ipos, kc);
         be->ScatterRows(v.RowSlice(begin, end), ipos, vc);
-        std::vector<uint8_t> visible;
-        bool any_dropped = false;
-        if (it.plan != nullptr && !it.plan->empty()) {
-          visible.assign(n, 1);
-          for (int j = 0; j < kNumVisualTokens; ++j) {
-            if (it.plan->drop[j] && it.plan->stop_layer[j] <= l) {
-              visible[j + 1] = 0;
-              any_dropped = true;
-            }
-          }
-        }
-        if (!any_dropped) visible.clear();
+        const std::vector<uint8_t> visible = VisibleKeys(it.plan, l, n);
         be->Attention(q.RowSlice(begin, end), ipos, kc, vc, visible, as, attn.RowSlice(begin, end));
         for (int64_t r = begin; r < end; ++r) {
           double vis = 0;
@@ -579,16 +583,7 @@ struct OpenVlaModel::Impl {
         Tensor kc = items[i].kv->k(l).RowSlice(0, p + 1), vc = items[i].kv->v(l).RowSlice(0, p + 1);
         be->Copy(k.RowSlice(i, i + 1), kc.RowSlice(p, p + 1));
         be->Copy(v.RowSlice(i, i + 1), vc.RowSlice(p, p + 1));
-        std::vector<uint8_t> visible;
-        const ReusePlan* plan = items[i].plan;
-        if (plan != nullptr && !plan->empty()) {
-          for (int j = 0; j < kNumVisualTokens && j + 1 <= p; ++j) {
-            if (plan->drop[j] && plan->stop_layer[j] <= l) {
-              if (visible.empty()) visible.assign(p + 1, 1);
-              visible[j + 1] = 0;
-            }
-          }
-        }
+        const std::vector<uint8_t> visible = VisibleKeys(items[i].plan, l, p + 1);
         be->Attention(q.RowSlice(i, i + 1), std::span<const int32_t>(&pos[i], 1), kc, vc, visible,
                       as, attn.RowSlice(i, i + 1));
       }

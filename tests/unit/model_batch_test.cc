@@ -179,6 +179,31 @@ TEST_F(ModelBatchTest, DropPlanChangesLogitsAndSavesFlops) {
   EXPECT_EQ(dropped.tokens_per_layer, (std::vector<int>{n, n - 128}));
 }
 
+TEST_F(ModelBatchTest, DecodeHidesTheKeysThePlanDropped) {
+  // After a prefill that drops tokens 0..127 from layer 1, a decode pass given the plan must not
+  // attend to them in layer 1, so its logits differ from the same pass given no plan (whose
+  // queries then see the dropped positions' unwritten cache rows).
+  const RgbImage a = RandomImage(9);
+  auto s = NewSession("stack the blocks");
+  const ReusePlan plan = Plan(0, 127, /*stop=*/1, /*drop=*/1);
+  const StepResult r = Step1(s.get(), a, &plan);
+  auto decode = [&](const ReusePlan* p) {
+    std::vector<DecodeItem> d(1);
+    d[0].kv = s->kv.get();
+    d[0].token = r.tokens[0];
+    d[0].position = s->prompt_length;
+    d[0].want_logits = true;
+    d[0].plan = p;
+    EXPECT_TRUE(pipe_->model().Decode(d).ok());
+    return d[0].logits;
+  };
+  const std::vector<float> masked = decode(&plan), unmasked = decode(nullptr);
+  ASSERT_EQ(masked.size(), static_cast<size_t>(pipe_->info().vocab));
+  EXPECT_GT(RelDiff(masked, unmasked), 1e-4);
+  // The same masked pass again is deterministic (the pass rewrites only its own position).
+  EXPECT_EQ(decode(&plan), masked);
+}
+
 TEST_F(ModelBatchTest, AttentionCaptureShapesAndRanges) {
   const RgbImage a = RandomImage(8);
   auto s = NewSession("close the microwave");
