@@ -32,4 +32,22 @@ absl::StatusOr<std::vector<double>> UnnormalizeAction(const std::vector<double>&
   return out;
 }
 
+absl::StatusOr<DecodedAction> DecodeActionTokens(const std::vector<int>& tokens,
+                                                 const checkpoint::OpenVlaConfig& config,
+                                                 const std::string& unnorm_key) {
+  auto stats = config.norm_stats.find(unnorm_key);
+  if (stats == config.norm_stats.end()) {
+    return absl::NotFoundError(absl::StrCat("no statistics for unnorm_key \"", unnorm_key, "\""));
+  }
+  DecodedAction out;
+  for (int id : tokens) {
+    out.normalized.push_back(
+        TokenToNormalizedAction(id, config.action_vocab_size(), config.n_action_bins));
+  }
+  absl::StatusOr<std::vector<double>> action = UnnormalizeAction(out.normalized, stats->second);
+  if (!action.ok()) return action.status();
+  out.action = std::move(*action);
+  return out;
+}
+
 }  // namespace vla::openvla

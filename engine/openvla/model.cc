@@ -673,4 +673,21 @@ absl::StatusOr<Tensor> OpenVlaModel::EncodeImages(std::span<const std::vector<fl
 absl::Status OpenVlaModel::Prefill(std::span<PrefillItem> items) { return impl_->Prefill(items); }
 absl::Status OpenVlaModel::Decode(std::span<DecodeItem> items) { return impl_->Decode(items); }
 
+absl::Status OpenVlaModel::GreedyDecode(std::span<DecodeItem> items, int num_tokens,
+                                        std::vector<std::vector<int>>* tokens) {
+  tokens->assign(items.size(), {});
+  for (size_t i = 0; i < items.size(); ++i) (*tokens)[i].push_back(items[i].token);
+  for (int k = 1; k < num_tokens; ++k) {
+    RETURN_IF_ERROR(impl_->Decode(items));
+    for (size_t i = 0; i < items.size(); ++i) {
+      (*tokens)[i].push_back(items[i].next_token);
+      if (k + 1 < num_tokens) {
+        items[i].token = items[i].next_token;
+        items[i].position++;
+      }
+    }
+  }
+  return absl::OkStatus();
+}
+
 }  // namespace vla::openvla

@@ -86,6 +86,11 @@ class OpenVlaModel {
   absl::Status Prefill(std::span<PrefillItem> items);
   // One decode pass for every item.
   absl::Status Decode(std::span<DecodeItem> items);
+  // Greedy generation after a prefill: item i enters with `token` = the prefill's next token and
+  // `position` = its prompt length (kv, plan set); runs num_tokens - 1 batched decode passes and
+  // writes num_tokens ids (the entering token first) to tokens[i]. Items are left at the last pass.
+  absl::Status GreedyDecode(std::span<DecodeItem> items, int num_tokens,
+                            std::vector<std::vector<int>>* tokens);
 
  private:
   struct Impl;

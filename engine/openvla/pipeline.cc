@@ -134,31 +134,23 @@ absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepRes
   t0 = std::chrono::steady_clock::now();
   std::vector<DecodeItem> dec(inputs.size());
   for (size_t i = 0; i < inputs.size(); ++i) {
-    results[i].tokens[0] = pre[i].next_token;
     dec[i].kv = pre[i].kv;
     dec[i].plan = inputs[i].plan;
+    dec[i].token = pre[i].next_token;
+    dec[i].position = inputs[i].session->prompt_length;
   }
-  for (int k = 1; k < kActionTokens; ++k) {
-    for (size_t i = 0; i < inputs.size(); ++i) {
-      dec[i].token = results[i].tokens[k - 1];
-      dec[i].position = inputs[i].session->prompt_length + k - 1;
-    }
-    RETURN_IF_ERROR(model_->Decode(dec));
-    for (size_t i = 0; i < inputs.size(); ++i) results[i].tokens[k] = dec[i].next_token;
-  }
+  std::vector<std::vector<int>> tokens;
+  RETURN_IF_ERROR(model_->GreedyDecode(dec, kActionTokens, &tokens));
   RETURN_IF_ERROR(backend_->Synchronize());
   tm.decode_ms = MsSince(t0);
 
   for (size_t i = 0; i < inputs.size(); ++i) {
     StepResult& r = results[i];
-    std::vector<double> norm(kActionTokens);
-    for (int k = 0; k < kActionTokens; ++k) {
-      norm[k] = TokenToNormalizedAction(r.tokens[k], cfg.action_vocab_size(), cfg.n_action_bins);
-      r.action_normalized[k] = norm[k];
-    }
-    ASSIGN_OR_RETURN(std::vector<double> act,
-                     UnnormalizeAction(norm, cfg.norm_stats.at(inputs[i].session->unnorm_key)));
-    std::copy(act.begin(), act.end(), r.action.begin());
+    ASSIGN_OR_RETURN(DecodedAction act,
+                     DecodeActionTokens(tokens[i], cfg, inputs[i].session->unnorm_key));
+    std::copy(tokens[i].begin(), tokens[i].end(), r.tokens.begin());
+    std::copy(act.normalized.begin(), act.normalized.end(), r.action_normalized.begin());
+    std::copy(act.action.begin(), act.action.end(), r.action.begin());
     if (keep_logits) r.prefill_logits = std::move(pre[i].last_logits);
     r.stats = std::move(pre[i].stats);
     r.tokens_per_layer = std::move(pre[i].tokens_per_layer);

@@ -96,6 +96,8 @@ std::vector<float> F32(const checkpoint::SafetensorsFile& f, const std::string& 
 
 std::vector<int64_t> I64(const checkpoint::SafetensorsFile& f, const std::string& name) {
   const checkpoint::TensorView* t = f.Find(name);
+  EXPECT_TRUE(t != nullptr && t->dtype == DType::kI64) << name << " must be an I64 tensor";
+  if (t != nullptr && t->dtype != DType::kI64) t = nullptr;
   std::vector<int64_t> v(t ? t->numel() : 0);
   if (t) std::memcpy(v.data(), t->data, v.size() * 8);
   return v;
@@ -103,6 +105,8 @@ std::vector<int64_t> I64(const checkpoint::SafetensorsFile& f, const std::string
 
 std::vector<double> F64(const checkpoint::SafetensorsFile& f, const std::string& name) {
   const checkpoint::TensorView* t = f.Find(name);
+  EXPECT_TRUE(t != nullptr && t->dtype == DType::kF64) << name << " must be an F64 tensor";
+  if (t != nullptr && t->dtype != DType::kF64) t = nullptr;
   std::vector<double> v(t ? t->numel() : 0);
   if (t) std::memcpy(v.data(), t->data, v.size() * 8);
   return v;
@@ -171,16 +175,14 @@ TEST_F(GoldenTest, EveryStageOfEveryCaseMatchesTheReference) {
     Stage("final_norm(last)", dumped["llm.final_norm"], last_row);
     Stage("prefill_logits", items[0].last_logits, F32(g, "prefill_logits"));
 
-    // Greedy tokens with the KV cache.
-    std::vector<int> tokens = {items[0].next_token};
-    for (int k = 1; k < 7; ++k) {
-      std::vector<openvla::DecodeItem> d(1);
-      d[0].kv = kv->get();
-      d[0].token = tokens.back();
-      d[0].position = N + k - 1;
-      ASSERT_TRUE(model_->Decode(d).ok());
-      tokens.push_back(d[0].next_token);
-    }
+    // Greedy tokens with the KV cache, through the engine's own generation loop.
+    std::vector<openvla::DecodeItem> d(1);
+    d[0].kv = kv->get();
+    d[0].token = items[0].next_token;
+    d[0].position = N;
+    std::vector<std::vector<int>> generated;
+    ASSERT_TRUE(model_->GreedyDecode(d, 7, &generated).ok());
+    const std::vector<int>& tokens = generated[0];
     const auto want_tokens = I64(g, "tokens");
     const auto gaps = F32(g, "logit_gaps");
     ASSERT_EQ(want_tokens.size(), 7u);
@@ -196,17 +198,14 @@ TEST_F(GoldenTest, EveryStageOfEveryCaseMatchesTheReference) {
     std::printf("  tokens %s\n", tokens == std::vector<int>(want_tokens.begin(), want_tokens.end()) ? "identical" : "DIFFER");
 
     // Action decoding of the reference's tokens (independent of any token flip above).
-    std::vector<double> norm(7);
-    for (int k = 0; k < 7; ++k) {
-      norm[k] = openvla::TokenToNormalizedAction(static_cast<int>(want_tokens[k]), cfg.action_vocab_size(),
-                                                 cfg.n_action_bins);
-    }
-    auto act = openvla::UnnormalizeAction(norm, cfg.norm_stats.at(unnorm_key));
-    ASSERT_TRUE(act.ok());
+    auto act = openvla::DecodeActionTokens(std::vector<int>(want_tokens.begin(), want_tokens.end()),
+                                           cfg, unnorm_key);
+    ASSERT_TRUE(act.ok()) << act.status();
     const auto want_norm = F64(g, "action_norm"), want_act = F64(g, "action");
     double worst = 0;
     for (int k = 0; k < 7; ++k) {
-      worst = std::max({worst, std::fabs(norm[k] - want_norm[k]), std::fabs((*act)[k] - want_act[k])});
+      worst = std::max({worst, std::fabs(act->normalized[k] - want_norm[k]),
+                        std::fabs(act->action[k] - want_act[k])});
     }
     std::printf("  %-28s worst absolute error %.3e (allowed %.0e)\n", "action", worst, kActionTol);
     EXPECT_LE(worst, kActionTol);
