@@ -1,6 +1,5 @@
 // Checkpoint loading (OpenVlaModel::Create) with the strict tensor table, and config.json parsing
 // (openvla-spec.md §7.2-§7.3).
-#include <unistd.h>
 
 #include <filesystem>
 #include <functional>
@@ -15,6 +14,7 @@
 #include "engine/openvla/model.h"
 #include "engine/tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
+#include "tests/unit/scoped_temp_dir.h"
 
 namespace vla::openvla {
 namespace {
@@ -26,14 +26,14 @@ using checkpoint::SafetensorsWriter;
 class LoaderTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    root_ = new fs::path(fs::temp_directory_path() /
-                         ("vla_loader_test_" + std::to_string(getpid())));
-    fs::remove_all(*root_);
+    dir_ = new vla::testing::ScopedTempDir("loader_test");
+    root_ = &dir_->path();
     ASSERT_TRUE(vla::tools::WriteTinyModel((*root_ / "tiny").string(), 7, 1).ok());
   }
   static void TearDownTestSuite() {
-    fs::remove_all(*root_);
-    delete root_;
+    delete dir_;
+    dir_ = nullptr;
+    root_ = nullptr;
   }
 
   // Copies the tiny checkpoint into `name` with its tensors passed through `edit`: the callback
@@ -67,9 +67,11 @@ class LoaderTest : public ::testing::Test {
     return m.status();
   }
 
-  static fs::path* root_;
+  static vla::testing::ScopedTempDir* dir_;
+  static const fs::path* root_;
 };
-fs::path* LoaderTest::root_ = nullptr;
+vla::testing::ScopedTempDir* LoaderTest::dir_ = nullptr;
+const fs::path* LoaderTest::root_ = nullptr;
 
 bool Contains(const absl::Status& s, const std::string& needle) {
   return std::string(s.message()).find(needle) != std::string::npos;

@@ -1,6 +1,5 @@
 // The tiny model through Pipeline::Step: batching, ReusePlan (reuse and drop) and attention
 // capture (design.md §3).
-#include <unistd.h>
 
 #include <algorithm>
 #include <cmath>
@@ -15,6 +14,7 @@
 #include "engine/openvla/reuse_plan.h"
 #include "engine/tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
+#include "tests/unit/scoped_temp_dir.h"
 
 namespace vla::openvla {
 namespace {
@@ -44,8 +44,8 @@ double RelDiff(const std::vector<float>& a, const std::vector<float>& b) {
 class ModelBatchTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    root_ = new fs::path(fs::temp_directory_path() / ("vla_model_batch_test_" + std::to_string(getpid())));
-    fs::remove_all(*root_);
+    dir_ = new vla::testing::ScopedTempDir("model_batch_test");
+    root_ = &dir_->path();
     ASSERT_TRUE(vla::tools::WriteTinyModel(root_->string(), 11, 1).ok());
     PipelineOptions o;
     o.model_dir = root_->string();
@@ -57,8 +57,9 @@ class ModelBatchTest : public ::testing::Test {
   static void TearDownTestSuite() {
     delete pipe_;
     pipe_ = nullptr;
-    fs::remove_all(*root_);
-    delete root_;
+    delete dir_;
+    dir_ = nullptr;
+    root_ = nullptr;
   }
   void SetUp() override { ASSERT_NE(pipe_, nullptr); }
 
@@ -89,10 +90,12 @@ class ModelBatchTest : public ::testing::Test {
     return p;
   }
 
-  static fs::path* root_;
+  static vla::testing::ScopedTempDir* dir_;
+  static const fs::path* root_;
   static Pipeline* pipe_;
 };
-fs::path* ModelBatchTest::root_ = nullptr;
+vla::testing::ScopedTempDir* ModelBatchTest::dir_ = nullptr;
+const fs::path* ModelBatchTest::root_ = nullptr;
 Pipeline* ModelBatchTest::pipe_ = nullptr;
 
 TEST_F(ModelBatchTest, BatchOfTwoEqualsTwoSingleCalls) {

@@ -2,7 +2,6 @@
 // buffers, float conversion, gzip reading and sharded checkpoint directories.
 #include "engine/checkpoint/safetensors.h"
 
-#include <unistd.h>
 #include <zlib.h>
 
 #include <cmath>
@@ -18,6 +17,7 @@
 
 #include "engine/tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
+#include "tests/unit/scoped_temp_dir.h"
 
 namespace vla::checkpoint {
 namespace {
@@ -244,15 +244,8 @@ TEST(SafetensorsTest, ToFloat32RejectsIntegerDtype) {
 
 class SafetensorsDirTest : public ::testing::Test {
  protected:
-  void SetUp() override {
-    root_ = fs::temp_directory_path() /
-            ("vla_safetensors_test_" + std::to_string(getpid()) + "_" +
-             ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(root_);
-    fs::create_directories(root_);
-  }
-  void TearDown() override { fs::remove_all(root_); }
-  fs::path root_;
+  vla::testing::ScopedTempDir dir_{"safetensors_test"};
+  const fs::path& root_ = dir_.path();
 };
 
 std::string Slurp(const fs::path& p) {

@@ -3,7 +3,6 @@
 // parsed here independently of the engine's reader.
 #include "engine/tools/lib/tiny_model.h"
 
-#include <unistd.h>
 
 #include <cstdint>
 #include <cstring>
@@ -22,6 +21,7 @@
 #include "engine/tokenizer/tokenizer.h"
 #include "engine/tools/lib/tiny_tokenizer.h"
 #include "gtest/gtest.h"
+#include "tests/unit/scoped_temp_dir.h"
 
 namespace vla::tools {
 namespace {
@@ -102,15 +102,8 @@ std::vector<checkpoint::TensorSpec> ExpectedTensors() {
 
 class TinyModelTest : public ::testing::Test {
  protected:
-  void SetUp() override {
-    root_ = fs::temp_directory_path() /
-            ("vla_tiny_model_test_" + std::to_string(getpid()) + "_" +
-             ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(root_);
-    fs::create_directories(root_);
-  }
-  void TearDown() override { fs::remove_all(root_); }
-  fs::path root_;
+  vla::testing::ScopedTempDir dir_{"tiny_model_test"};
+  const fs::path& root_ = dir_.path();
 };
 
 TEST_F(TinyModelTest, WritesExactlyTheTensorTableInBf16) {
