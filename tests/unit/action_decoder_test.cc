@@ -115,3 +115,31 @@ TEST(ActionDecoderTest, RejectsSizeMismatch) {
 
 }  // namespace
 }  // namespace vla::openvla
+
+namespace vla::openvla {
+namespace {
+
+TEST(ActionDecoderTest, DecodeActionTokensUsesTheKeysStatistics) {
+  checkpoint::OpenVlaConfig cfg;
+  cfg.text.vocab_size = 32064;
+  checkpoint::ActionStats s;
+  s.q01 = {0.0, -1.0};
+  s.q99 = {2.0, 1.0};
+  s.mask = {true, false};
+  cfg.norm_stats["k"] = s;
+  // 31872: k = 127 → 0.0; 31744: k = 254 → 254/255.
+  auto a = DecodeActionTokens({31872, 31744}, cfg, "k");
+  ASSERT_TRUE(a.ok()) << a.status();
+  EXPECT_NEAR(a->normalized[0], 0.0, 1e-15);
+  EXPECT_NEAR(a->normalized[1], 254.0 / 255.0, 1e-12);
+  EXPECT_NEAR(a->action[0], 1.0, 1e-12);               // 0.5 (0 + 1) · 2 + 0
+  EXPECT_NEAR(a->action[1], 254.0 / 255.0, 1e-12);     // mask false: passes through
+  auto missing = DecodeActionTokens({31872, 31744}, cfg, "absent");
+  ASSERT_FALSE(missing.ok());
+  EXPECT_EQ(missing.status().code(), absl::StatusCode::kNotFound);
+  EXPECT_NE(std::string(missing.status().message()).find("absent"), std::string::npos);
+  EXPECT_FALSE(DecodeActionTokens({31872}, cfg, "k").ok());  // one token for two dimensions
+}
+
+}  // namespace
+}  // namespace vla::openvla
