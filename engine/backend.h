@@ -43,6 +43,12 @@ class Backend {
   // `rows` x `cols` is the 2-D view of the tensor (e.g. [out, in] for Linear weights).
   virtual absl::StatusOr<Tensor> UploadWeight(const checkpoint::TensorView& src, int64_t rows,
                                               int64_t cols) = 0;
+  // A weight of `rows` x `cols` in the weight format, filled with values uniform in
+  // [center - half_width, center + half_width] from CounterUniform (engine/core/counter_rng.h):
+  // element i gets the same value on every backend (up to the weight format's rounding).
+  // For benchmarks at full size without a 15 GB checkpoint (vla-bench) and for tests.
+  virtual absl::StatusOr<Tensor> RandomWeight(int64_t rows, int64_t cols, float center,
+                                              float half_width, uint64_t seed) = 0;
   // Host f32 <-> activation tensor.
   virtual absl::Status Upload(std::span<const float> host, const Tensor& dst) = 0;
   virtual absl::Status Download(const Tensor& src, std::span<float> host) = 0;
@@ -94,5 +100,12 @@ class Backend {
 };
 
 std::unique_ptr<Backend> MakeCpuBackend();
+
+// The CUDA backend on device `device_index` (bf16 weights and activations, f32 accumulation).
+// UNAVAILABLE when this build has no CUDA backend or the device cannot be used; the message
+// says which.
+absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index);
+// Usable CUDA devices (0 when the build has no CUDA backend or no driver/GPU is present).
+int CudaDeviceCount();
 
 }  // namespace vla

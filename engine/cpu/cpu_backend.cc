@@ -11,6 +11,7 @@
 #include "absl/strings/str_cat.h"
 #include "engine/backend.h"
 #include "engine/core/check.h"
+#include "engine/core/counter_rng.h"
 #include "engine/core/status_macros.h"
 
 namespace vla {
@@ -40,6 +41,16 @@ class CpuBackend final : public Backend {
     ASSIGN_OR_RETURN(std::vector<float> values, checkpoint::ToFloat32(src));
     ASSIGN_OR_RETURN(Tensor t, Alloc(rows, cols));
     std::memcpy(t.data(), values.data(), values.size() * 4);
+    return t;
+  }
+
+  absl::StatusOr<Tensor> RandomWeight(int64_t rows, int64_t cols, float center, float half_width,
+                                      uint64_t seed) override {
+    ASSIGN_OR_RETURN(Tensor t, Alloc(rows, cols));
+    float* p = t.ptr<float>();
+    for (int64_t i = 0; i < rows * cols; ++i) {
+      p[i] = CounterUniform(seed, static_cast<uint64_t>(i), center, half_width);
+    }
     return t;
   }
 
@@ -312,5 +323,13 @@ class CpuBackend final : public Backend {
 }  // namespace
 
 std::unique_ptr<Backend> MakeCpuBackend() { return std::make_unique<CpuBackend>(); }
+
+#if !defined(VLA_HAVE_CUDA)
+absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index) {
+  return absl::UnavailableError("this build has no CUDA backend (configured with VLA_CUDA=OFF or "
+                                "without a CUDA compiler); use --device=cpu");
+}
+int CudaDeviceCount() { return 0; }
+#endif
 
 }  // namespace vla

@@ -36,19 +36,47 @@ struct LlamaLayer {
   Tensor wq, wk, wv, wo, gate, up, down;
 };
 
-// Loads tensors by name with shape checks; records what was used.
+// Range of a random weight of this name and fan-in: norms near 1, LayerScale near 0.1, biases
+// and embeddings small, matrices uniform with variance 1/fan_in (activations stay O(1) through
+// 32 layers, so benchmarks run on finite numbers).
+void RandomRange(const std::string& name, int64_t fan_in, float* center, float* half_width) {
+  auto ends_with = [&](std::string_view suffix) {
+    return name.size() >= suffix.size() &&
+           name.compare(name.size() - suffix.size(), suffix.size(), suffix) == 0;
+  };
+  *center = 0.0f;
+  *half_width = 0.02f;
+  if (name.find("norm") != std::string::npos && ends_with(".weight")) {
+    *center = 1.0f;
+    *half_width = 0.05f;
+  } else if (ends_with("scale_factor")) {
+    *center = 0.1f;
+  } else if (ends_with(".weight") && name.find("embed_tokens") == std::string::npos) {
+    *half_width = std::sqrt(3.0f / static_cast<float>(std::max<int64_t>(fan_in, 1)));
+  }
+}
+
+// Loads tensors by name with shape checks. Without a checkpoint (CreateRandom) every tensor is
+// generated on the backend from `seed` and the tensor's name.
 class WeightLoader {
  public:
-  WeightLoader(const checkpoint::Checkpoint& ckpt, Backend* backend, const checkpoint::OpenVlaConfig& cfg)
-      : ckpt_(ckpt), backend_(backend) {
+  WeightLoader(const checkpoint::Checkpoint* ckpt, Backend* backend,
+               const checkpoint::OpenVlaConfig& cfg, uint64_t seed = 0)
+      : ckpt_(ckpt), backend_(backend), seed_(seed) {
     for (const auto& s : checkpoint::RequiredTensors(cfg)) expected_[s.name] = s.shape;
   }
 
   absl::StatusOr<Tensor> Get(const std::string& name, int64_t rows, int64_t cols) {
-    const checkpoint::TensorView* t = ckpt_.Find(name);
-    if (t == nullptr) return absl::NotFoundError(absl::StrCat("checkpoint lacks tensor \"", name, "\""));
     auto it = expected_.find(name);
     VLA_CHECK(it != expected_.end());
+    if (ckpt_ == nullptr) {
+      float center, half_width;
+      RandomRange(name, cols, &center, &half_width);
+      return backend_->RandomWeight(rows, cols, center, half_width,
+                                    seed_ ^ std::hash<std::string>{}(name));
+    }
+    const checkpoint::TensorView* t = ckpt_->Find(name);
+    if (t == nullptr) return absl::NotFoundError(absl::StrCat("checkpoint lacks tensor \"", name, "\""));
     if (t->shape != it->second) {
       return absl::InvalidArgumentError(absl::StrCat("tensor \"", name, "\" has shape [",
                                                      absl::StrJoin(t->shape, ", "), "], expected [",
@@ -66,8 +94,9 @@ class WeightLoader {
   }
 
  private:
-  const checkpoint::Checkpoint& ckpt_;
+  const checkpoint::Checkpoint* ckpt_;
   Backend* backend_;
+  uint64_t seed_;
   std::map<std::string, std::vector<int64_t>> expected_;
 };
 
@@ -632,14 +661,25 @@ absl::StatusOr<std::unique_ptr<OpenVlaModel>> OpenVlaModel::Create(const std::st
 
 absl::StatusOr<std::unique_ptr<OpenVlaModel>> OpenVlaModel::Create(
     const checkpoint::OpenVlaConfig& cfg, const checkpoint::Checkpoint& ckpt, Backend* backend) {
+  RETURN_IF_ERROR(CheckTensorTable(cfg, ckpt));
+  return Load(cfg, &ckpt, backend, 0);
+}
+
+absl::StatusOr<std::unique_ptr<OpenVlaModel>> OpenVlaModel::CreateRandom(
+    const checkpoint::OpenVlaConfig& cfg, Backend* backend, uint64_t seed) {
+  return Load(cfg, nullptr, backend, seed);
+}
+
+absl::StatusOr<std::unique_ptr<OpenVlaModel>> OpenVlaModel::Load(
+    const checkpoint::OpenVlaConfig& cfg, const checkpoint::Checkpoint* ckpt, Backend* backend,
+    uint64_t seed) {
   if (cfg.dino.num_patches() != kNumVisualTokens || cfg.siglip.num_patches() != kNumVisualTokens) {
     return absl::InvalidArgumentError("both towers must produce 256 patches (224 px, patch 14)");
   }
-  RETURN_IF_ERROR(CheckTensorTable(cfg, ckpt));
   auto impl = std::make_unique<Impl>();
   impl->cfg = cfg;
   impl->be = backend;
-  WeightLoader wl(ckpt, backend, cfg);
+  WeightLoader wl(ckpt, backend, cfg, seed);
   ASSIGN_OR_RETURN(impl->dino, LoadTower(wl, "vision_backbone.featurizer.", cfg.dino, "dino"));
   ASSIGN_OR_RETURN(impl->siglip, LoadTower(wl, "vision_backbone.fused_featurizer.", cfg.siglip, "siglip"));
   const auto& t = cfg.text;

@@ -69,6 +69,10 @@ class OpenVlaModel {
   static absl::StatusOr<std::unique_ptr<OpenVlaModel>> Create(
       const checkpoint::OpenVlaConfig& config, const checkpoint::Checkpoint& ckpt,
       Backend* backend);
+  // Every weight generated on the backend (Backend::RandomWeight, keyed by `seed` and the tensor
+  // name) with the shapes `config` implies: full-size benchmarks without a checkpoint on disk.
+  static absl::StatusOr<std::unique_ptr<OpenVlaModel>> CreateRandom(
+      const checkpoint::OpenVlaConfig& config, Backend* backend, uint64_t seed);
   ~OpenVlaModel();
 
   const checkpoint::OpenVlaConfig& config() const;
@@ -94,6 +98,9 @@ class OpenVlaModel {
 
  private:
   struct Impl;
+  static absl::StatusOr<std::unique_ptr<OpenVlaModel>> Load(const checkpoint::OpenVlaConfig& config,
+                                                           const checkpoint::Checkpoint* ckpt,
+                                                           Backend* backend, uint64_t seed);
   explicit OpenVlaModel(std::unique_ptr<Impl> impl);
   std::unique_ptr<Impl> impl_;
 };
