@@ -41,12 +41,15 @@ if(NOT VLA_CUDA STREQUAL "OFF")
   endif()
   check_language(CUDA)
   if(CMAKE_CUDA_COMPILER)
+    # Hopper machine code (sm_90a: H100/H200) plus compute_90 PTX for newer GPUs; the flags are
+    # spelled out because this CMake predates the "90a" architecture name.
+    set(CMAKE_CUDA_ARCHITECTURES OFF)
+    set(VLA_CUDA_GENCODE "-gencode=arch=compute_90a,code=sm_90a;-gencode=arch=compute_90,code=compute_90"
+        CACHE STRING "nvcc -gencode flags of the CUDA backend")
+    set(CMAKE_CUDA_STANDARD 17)
     enable_language(CUDA)
     find_package(CUDAToolkit REQUIRED)
     set(VLA_HAVE_CUDA ON)
-    if(NOT CMAKE_CUDA_ARCHITECTURES)
-      set(CMAKE_CUDA_ARCHITECTURES 90)
-    endif()
   elseif(VLA_CUDA STREQUAL "ON")
     message(FATAL_ERROR "VLA_CUDA=ON but no CUDA compiler was found")
   endif()

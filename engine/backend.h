@@ -15,6 +15,7 @@
 #include <memory>
 #include <span>
 #include <string>
+#include <string_view>
 
 #include "absl/status/statusor.h"
 #include "engine/checkpoint/safetensors.h"
@@ -105,6 +106,9 @@ std::unique_ptr<Backend> MakeCpuBackend();
 // UNAVAILABLE when this build has no CUDA backend or the device cannot be used; the message
 // says which.
 absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index);
+// "cpu", "cuda", "cuda:N", or "auto" (CUDA device 0 when one is usable, else the CPU).
+// INVALID_ARGUMENT for another spelling; UNAVAILABLE as MakeCudaBackend.
+absl::StatusOr<std::unique_ptr<Backend>> MakeBackendFromSpec(const std::string& spec);
 // Usable CUDA devices (0 when the build has no CUDA backend or no driver/GPU is present).
 int CudaDeviceCount();
 

@@ -29,7 +29,8 @@ ABSL_FLAG(std::string, model, VLA_DEFAULT_MODEL_DIR,
 ABSL_FLAG(std::string, listen, "127.0.0.1:50051", "gRPC address HOST:PORT (port 0 picks one)");
 ABSL_FLAG(std::string, metrics_listen, "127.0.0.1:9464",
           "Prometheus /metrics address HOST:PORT (port 0 picks one; empty disables)");
-ABSL_FLAG(std::string, device, "auto", "auto|cpu|cuda[:N]");
+ABSL_FLAG(std::string, device, "auto",
+          "auto (CUDA device 0 if usable, else cpu) | cpu | cuda | cuda:N");
 ABSL_FLAG(int64_t, max_receive_message_bytes, 8 << 20, "largest accepted request message");
 ABSL_FLAG(int, max_image_side, 4096, "largest accepted image width or height, in pixels");
 ABSL_FLAG(int64_t, max_image_pixels, 4096LL * 4096, "largest accepted image width*height");
@@ -46,15 +47,6 @@ namespace {
 std::atomic<bool> g_stop{false};
 void OnSignal(int) { g_stop = true; }
 
-absl::StatusOr<std::unique_ptr<vla::Backend>> MakeBackend(const std::string& device) {
-  if (device == "cpu" || device == "auto") return vla::MakeCpuBackend();
-  if (device.rfind("cuda", 0) == 0) {
-    return absl::UnimplementedError(
-        absl::StrCat("--device=", device, ": this build has no CUDA backend yet; use cpu"));
-  }
-  return absl::InvalidArgumentError(absl::StrCat("--device=", device, ": expected auto|cpu|cuda[:N]"));
-}
-
 int Fail(const absl::Status& s) {
   std::fprintf(stderr, "vla-server: %s\n", std::string(s.ToString()).c_str());
   return 1;
@@ -70,7 +62,7 @@ int main(int argc, char** argv) {
 
   auto policy = vla::selection::ParsePolicyKind(absl::GetFlag(FLAGS_default_policy));
   if (!policy.ok()) return Fail(policy.status());
-  auto backend = MakeBackend(absl::GetFlag(FLAGS_device));
+  auto backend = vla::MakeBackendFromSpec(absl::GetFlag(FLAGS_device));
   if (!backend.ok()) return Fail(backend.status());
 
   vla::openvla::PipelineOptions popts;

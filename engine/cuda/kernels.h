@@ -1,0 +1,85 @@
+// Launchers of the CUDA backend's kernels (kernels_*.cu). Plain C++ so that the backend (.cc,
+// compiled by the host compiler with Abseil) includes no device code.
+//
+// Contracts shared by every launcher:
+// - Activations and weights are bf16 (`void*` here), row-major, `s*` = row stride in elements.
+// - Index arrays (ids, positions, key masks) are device pointers (the backend stages them).
+// - Every launch is asynchronous on `stream`; the launcher returns cudaGetLastError().
+// - Arithmetic is f32; results are rounded to bf16 once, on store.
+#pragma once
+
+#include <cuda_runtime.h>
+
+#include <cstdint>
+
+namespace vla::cuda {
+
+cudaError_t RandomFill(void* dst, int64_t n, float center, float half_width, uint64_t seed,
+                       cudaStream_t stream);
+
+// y = LayerNorm(x) * w + b (b may be null).
+cudaError_t LayerNorm(const void* x, int64_t sx, const void* w, const void* b, float eps,
+                      void* y, int64_t sy, int64_t rows, int64_t cols, cudaStream_t stream);
+// y = x * rsqrt(mean(x²) + eps) * w.
+cudaError_t RmsNorm(const void* x, int64_t sx, const void* w, float eps, void* y, int64_t sy,
+                    int64_t rows, int64_t cols, cudaStream_t stream);
+// In place exact GELU.
+cudaError_t Gelu(void* x, int64_t sx, int64_t rows, int64_t cols, cudaStream_t stream);
+// out = silu(gate) * up (out may alias gate).
+cudaError_t SiluMul(const void* gate, int64_t sg, const void* up, int64_t su, void* out,
+                    int64_t so, int64_t rows, int64_t cols, cudaStream_t stream);
+// x += y; sy == 0 broadcasts y's single row.
+cudaError_t Add(void* x, int64_t sx, const void* y, int64_t sy, int64_t rows, int64_t cols,
+                cudaStream_t stream);
+// x[r, c] *= scale[c].
+cudaError_t MulColumns(void* x, int64_t sx, const void* scale, int64_t rows, int64_t cols,
+                       cudaStream_t stream);
+// out[i] = src[idx[i]], i < n.
+cudaError_t GatherRows(const void* src, int64_t ss, const int32_t* idx, void* out, int64_t so,
+                       int64_t n, int64_t cols, cudaStream_t stream);
+// dst[idx[i]] = src[i], i < n.
+cudaError_t ScatterRows(const void* src, int64_t ss, const int32_t* idx, void* dst, int64_t sd,
+                        int64_t n, int64_t cols, cudaStream_t stream);
+// Rotate-half RoPE on every head of x [rows, cols] at positions pos[rows].
+cudaError_t Rope(void* x, int64_t sx, const int32_t* pos, int64_t rows, int64_t cols,
+                 int head_dim, float theta, cudaStream_t stream);
+
+// Skinny GEMM (decode): y[M, N] = x[M, K] · w[N, K]ᵀ (+ bias[N], may be null), M <= 8.
+inline constexpr int64_t kMaxGemvRows = 8;
+// Whether Gemv handles this operand layout (K and both row strides multiples of 8 elements,
+// x and w 16-byte aligned); otherwise the caller uses a GEMM.
+bool GemvSupports(const void* x, int64_t sx, const void* w, int64_t sw, int64_t M, int64_t K);
+cudaError_t Gemv(const void* x, int64_t sx, const void* w, int64_t sw, const void* bias, void* y,
+                 int64_t sy, int64_t M, int64_t N, int64_t K, cudaStream_t stream);
+
+struct AttentionArgs {
+  const void* q = nullptr;
+  int64_t sq = 0;
+  const int32_t* q_pos = nullptr;  // [num_q]
+  int64_t num_q = 0;
+  const void* k = nullptr;
+  int64_t sk = 0;
+  const void* v = nullptr;  // unused by AttentionProbs
+  int64_t sv = 0;
+  int64_t num_k = 0;
+  const uint8_t* key_visible = nullptr;  // [num_k] or null (all visible)
+  int num_heads = 0, num_kv_heads = 0, head_dim = 0;
+  float scale = 0.f;
+  bool causal = false;
+};
+// out [num_q, H*hd] (stride so) = softmax(q kᵀ · scale, masked) v.
+cudaError_t Attention(const AttentionArgs& a, void* out, int64_t so, cudaStream_t stream);
+// probs [num_q * H, num_k] (stride sp): row i*H + h = the softmax of query i, head h; masked and
+// causally hidden keys get 0.
+cudaError_t AttentionProbs(const AttentionArgs& a, void* probs, int64_t sp, cudaStream_t stream);
+// The largest head_dim the attention kernels support.
+inline constexpr int kMaxHeadDim = 256;
+
+// image [3*height, width] → patches [(height/p)*(width/p), 3*p*p], rows (c, ky, kx).
+cudaError_t Patchify(const void* image, int64_t si, int height, int width, int patch,
+                     void* patches, int64_t sp, cudaStream_t stream);
+// out[r] = argmax of row r (lowest index on ties; NaN never wins).
+cudaError_t ArgmaxRows(const void* x, int64_t sx, int64_t rows, int64_t cols, int32_t* out,
+                       cudaStream_t stream);
+
+}  // namespace vla::cuda
