@@ -31,6 +31,13 @@ struct AttentionShape {
   bool causal = false;   // key visible iff key_pos <= query_pos (absolute positions)
 };
 
+// One session's part of a batched decode attention (Backend::DecodeAttention).
+struct DecodeSession {
+  Tensor k_cache, v_cache;  // [capacity, Hkv*hd]: rows are absolute positions
+  int32_t position = 0;     // the new token's position
+  std::span<const uint8_t> key_visible;  // empty (all) or position + 1 entries
+};
+
 class Backend {
  public:
   virtual ~Backend() = default;
@@ -86,6 +93,13 @@ class Backend {
   virtual void Attention(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
                          const Tensor& v, std::span<const uint8_t> key_visible,
                          const AttentionShape& shape, const Tensor& out) = 0;
+  // One decode step of several sessions at once. For each b: row b of k_new / v_new [B, Hkv*hd]
+  // is written to row sessions[b].position of that session's caches, then out row b = causal
+  // attention of q row b (at that position) over cache rows [0, position], masked by
+  // key_visible. shape.causal is implied.
+  virtual void DecodeAttention(const Tensor& q, const Tensor& k_new, const Tensor& v_new,
+                               std::span<const DecodeSession> sessions,
+                               const AttentionShape& shape, const Tensor& out) = 0;
   // Attention probabilities for a few query rows: probs [Tq * H, Tk] (row = query i, head h at
   // i*H + h), same masking as Attention. For attention statistics, never the whole prompt.
   virtual void AttentionProbs(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,

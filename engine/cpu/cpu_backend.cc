@@ -237,6 +237,26 @@ class CpuBackend final : public Backend {
     }
   }
 
+  void DecodeAttention(const Tensor& q, const Tensor& k_new, const Tensor& v_new,
+                       std::span<const DecodeSession> sessions, const AttentionShape& s,
+                       const Tensor& out) override {
+    VLA_CHECK(static_cast<int64_t>(sessions.size()) == q.rows() && k_new.rows() == q.rows() &&
+              v_new.rows() == q.rows() && out.rows() == q.rows());
+    AttentionShape causal = s;
+    causal.causal = true;
+    for (size_t b = 0; b < sessions.size(); ++b) {
+      const DecodeSession& ds = sessions[b];
+      const int64_t p = ds.position, r = static_cast<int64_t>(b);
+      VLA_CHECK(p >= 0 && p < ds.k_cache.rows() && p < ds.v_cache.rows());
+      Copy(k_new.RowSlice(r, r + 1), ds.k_cache.RowSlice(p, p + 1));
+      Copy(v_new.RowSlice(r, r + 1), ds.v_cache.RowSlice(p, p + 1));
+      const int32_t pos = ds.position;
+      Attention(q.RowSlice(r, r + 1), std::span<const int32_t>(&pos, 1),
+                ds.k_cache.RowSlice(0, p + 1), ds.v_cache.RowSlice(0, p + 1), ds.key_visible,
+                causal, out.RowSlice(r, r + 1));
+    }
+  }
+
   void AttentionProbs(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
                       std::span<const uint8_t> key_visible, const AttentionShape& s,
                       const Tensor& probs) override {

@@ -312,6 +312,44 @@ class CudaBackend final : public Backend {
     Note(cuda::Attention(a, out.data(), out.stride(), ctx_->stream), "Attention");
   }
 
+  void DecodeAttention(const Tensor& q, const Tensor& k_new, const Tensor& v_new,
+                       std::span<const DecodeSession> sessions, const AttentionShape& s,
+                       const Tensor& out) override {
+    const int64_t B = static_cast<int64_t>(sessions.size());
+    VLA_CHECK(B == q.rows() && k_new.rows() == B && v_new.rows() == B && out.rows() == B);
+    VLA_CHECK(q.cols() == s.num_heads * s.head_dim && k_new.cols() == s.num_kv_heads * s.head_dim &&
+              v_new.cols() == k_new.cols() && out.cols() == q.cols());
+    VLA_CHECK(s.head_dim <= cuda::kMaxHeadDim);
+    if (B == 0) return;
+    Enter();
+    std::vector<cuda::DecodeSlot> slots(B);
+    for (int64_t b = 0; b < B; ++b) {
+      const DecodeSession& ds = sessions[b];
+      VLA_CHECK(ds.position >= 0 && ds.position < ds.k_cache.rows() &&
+                ds.position < ds.v_cache.rows() && ds.k_cache.cols() == k_new.cols());
+      VLA_CHECK(ds.key_visible.empty() ||
+                static_cast<int64_t>(ds.key_visible.size()) == ds.position + 1);
+      cuda::DecodeSlot& slot = slots[b];
+      slot.k = ds.k_cache.data();
+      slot.v = ds.v_cache.data();
+      slot.sk = ds.k_cache.stride();
+      slot.sv = ds.v_cache.stride();
+      slot.position = ds.position;
+      if (!ds.key_visible.empty()) {
+        slot.key_visible =
+            static_cast<const uint8_t*>(Stage(ds.key_visible.data(), ds.key_visible.size()));
+        if (slot.key_visible == nullptr) return;
+      }
+    }
+    const auto* d_slots =
+        static_cast<const cuda::DecodeSlot*>(Stage(slots.data(), slots.size() * sizeof(slots[0])));
+    if (d_slots == nullptr) return;
+    Note(cuda::DecodeAttention(q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(),
+                               v_new.stride(), d_slots, B, s.num_heads, s.num_kv_heads,
+                               s.head_dim, s.scale, out.data(), out.stride(), ctx_->stream),
+         "DecodeAttention");
+  }
+
   void AttentionProbs(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
                       std::span<const uint8_t> key_visible, const AttentionShape& s,
                       const Tensor& probs) override {

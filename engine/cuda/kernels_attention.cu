@@ -30,29 +30,23 @@ __device__ inline int64_t KeyCount(const AttentionArgs& a, int64_t i) {
   return n < a.num_k ? n : a.num_k;
 }
 
-__global__ void __launch_bounds__(kWarps * 32) AttentionKernel(AttentionArgs a, bf16* out,
-                                                               int64_t so) {
-  const int64_t i = blockIdx.x;
-  const int h = blockIdx.y;
-  const int kvh = h / (a.num_heads / a.num_kv_heads);
+// One (query row, head) of softmax attention over keys [0, nk) of k/v (rows sk/sv apart, already
+// offset to the head's columns), keys with vis[j] == 0 skipped (vis may be null). Called by the
+// whole block; writes hd outputs to o.
+__device__ void AttendRow(const bf16* q, const bf16* k, int64_t sk, const bf16* v, int64_t sv,
+                          int64_t nk, const uint8_t* vis, int hd, float scale, bf16* o) {
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
-  const int hd = a.head_dim;
-  const bf16* q = static_cast<const bf16*>(a.q) + i * a.sq + h * hd;
-  const bf16* k = static_cast<const bf16*>(a.k) + kvh * hd;
-  const bf16* v = static_cast<const bf16*>(a.v) + kvh * hd;
-
   float qr[kPerLane], acc[kPerLane];
 #pragma unroll
   for (int e = 0; e < kPerLane; ++e) {
     const int d = lane + 32 * e;
-    qr[e] = d < hd ? __bfloat162float(q[d]) * a.scale : 0.f;
+    qr[e] = d < hd ? __bfloat162float(q[d]) * scale : 0.f;
     acc[e] = 0.f;
   }
   float m = -FLT_MAX, l = 0.f;
-  const int64_t nk = KeyCount(a, i);
   for (int64_t j = warp; j < nk; j += kWarps) {
-    if (a.key_visible != nullptr && a.key_visible[j] == 0) continue;
-    const bf16* kj = k + j * a.sk;
+    if (vis != nullptr && vis[j] == 0) continue;
+    const bf16* kj = k + j * sk;
     float dot = 0.f;
 #pragma unroll
     for (int e = 0; e < kPerLane; ++e) {
@@ -63,7 +57,7 @@ __global__ void __launch_bounds__(kWarps * 32) AttentionKernel(AttentionArgs a, 
     const float m_new = fmaxf(m, s);
     const float corr = __expf(m - m_new), p = __expf(s - m_new);
     l = l * corr + p;
-    const bf16* vj = v + j * a.sv;
+    const bf16* vj = v + j * sv;
 #pragma unroll
     for (int e = 0; e < kPerLane; ++e) {
       const int d = lane + 32 * e;
@@ -92,12 +86,49 @@ __global__ void __launch_bounds__(kWarps * 32) AttentionKernel(AttentionArgs a, 
     gl += sl[w] * f[w];
   }
   const float inv = gl > 0.f ? 1.f / gl : 0.f;  // no visible key: zeros, as on the CPU
-  bf16* o = out + i * so + h * hd;
   for (int d = threadIdx.x; d < hd; d += kWarps * 32) {
     float s = 0.f;
     for (int w = 0; w < kWarps; ++w) s += sacc[w][d] * f[w];
     o[d] = __float2bfloat16_rn(s * inv);
   }
+}
+
+__global__ void __launch_bounds__(kWarps * 32) AttentionKernel(AttentionArgs a, bf16* out,
+                                                               int64_t so) {
+  const int64_t i = blockIdx.x;
+  const int h = blockIdx.y;
+  const int kvh = h / (a.num_heads / a.num_kv_heads);
+  const int hd = a.head_dim;
+  AttendRow(static_cast<const bf16*>(a.q) + i * a.sq + h * hd,
+            static_cast<const bf16*>(a.k) + kvh * hd, a.sk,
+            static_cast<const bf16*>(a.v) + kvh * hd, a.sv, KeyCount(a, i), a.key_visible, hd,
+            a.scale, out + i * so + h * hd);
+}
+
+// Writes session b's new K/V row at its position (grid: sessions).
+__global__ void DecodeWriteKernel(const bf16* k_new, int64_t sk_new, const bf16* v_new,
+                                  int64_t sv_new, const DecodeSlot* slots, int64_t cols) {
+  const DecodeSlot& s = slots[blockIdx.x];
+  const bf16* kn = k_new + blockIdx.x * sk_new;
+  const bf16* vn = v_new + blockIdx.x * sv_new;
+  bf16* kd = static_cast<bf16*>(s.k) + s.position * s.sk;
+  bf16* vd = static_cast<bf16*>(s.v) + s.position * s.sv;
+  for (int64_t c = threadIdx.x; c < cols; c += blockDim.x) {
+    kd[c] = kn[c];
+    vd[c] = vn[c];
+  }
+}
+
+// Query b, head h over keys [0, position_b] of session b's cache (grid: sessions x heads).
+__global__ void __launch_bounds__(kWarps * 32)
+    DecodeAttentionKernel(const bf16* q, int64_t sq, const DecodeSlot* slots, int num_heads,
+                          int num_kv_heads, int hd, float scale, bf16* out, int64_t so) {
+  const DecodeSlot& s = slots[blockIdx.x];
+  const int h = blockIdx.y;
+  const int kvh = h / (num_heads / num_kv_heads);
+  AttendRow(q + blockIdx.x * sq + h * hd, static_cast<const bf16*>(s.k) + kvh * hd, s.sk,
+            static_cast<const bf16*>(s.v) + kvh * hd, s.sv, int64_t{s.position} + 1,
+            s.key_visible, hd, scale, out + blockIdx.x * so + h * hd);
 }
 
 // Scores of all keys in dynamic shared memory, then one block-wide softmax.
@@ -170,6 +201,26 @@ cudaError_t Attention(const AttentionArgs& a, void* out, int64_t so, cudaStream_
   if (a.num_q > 0) {
     const dim3 grid(static_cast<unsigned>(a.num_q), static_cast<unsigned>(a.num_heads));
     AttentionKernel<<<grid, kWarps * 32, 0, stream>>>(a, static_cast<bf16*>(out), so);
+  }
+  return cudaGetLastError();
+}
+
+cudaError_t DecodeAttention(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
+                            const void* v_new, int64_t sv_new, const DecodeSlot* slots,
+                            int64_t num_sessions, int num_heads, int num_kv_heads, int head_dim,
+                            float scale, void* out, int64_t so, cudaStream_t stream) {
+  if (head_dim <= 0 || head_dim > kMaxHeadDim || num_kv_heads <= 0 ||
+      num_heads % num_kv_heads != 0) {
+    return cudaErrorInvalidValue;
+  }
+  if (num_sessions > 0) {
+    const unsigned b = static_cast<unsigned>(num_sessions);
+    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<const bf16*>(k_new), sk_new,
+                                             static_cast<const bf16*>(v_new), sv_new, slots,
+                                             int64_t{num_kv_heads} * head_dim);
+    DecodeAttentionKernel<<<dim3(b, static_cast<unsigned>(num_heads)), kWarps * 32, 0, stream>>>(
+        static_cast<const bf16*>(q), sq, slots, num_heads, num_kv_heads, head_dim, scale,
+        static_cast<bf16*>(out), so);
   }
   return cudaGetLastError();
 }

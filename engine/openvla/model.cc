@@ -31,9 +31,11 @@ struct VitTower {
   std::vector<VitBlock> blocks;  // up to and including the taken block
 };
 
+// Q, K and V projections are one [d + 2 kv, d] matrix and gate/up one [2 m, d] matrix (rows
+// stacked at load), so each is one GEMM; the outputs are read through column slices.
 struct LlamaLayer {
   Tensor in_norm, post_norm;
-  Tensor wq, wk, wv, wo, gate, up, down;
+  Tensor wqkv, wo, gate_up, down;
 };
 
 // Range of a random weight of this name and fan-in: norms near 1, LayerScale near 0.1, biases
@@ -84,6 +86,22 @@ class WeightLoader {
     }
     return backend_->UploadWeight(*t, rows, cols);
   }
+  // Several [rows_i, cols] tensors stacked by rows into one weight, in the order given.
+  absl::StatusOr<Tensor> GetStacked(const std::vector<std::pair<std::string, int64_t>>& parts,
+                                    int64_t cols) {
+    int64_t rows = 0;
+    for (const auto& [name, r] : parts) rows += r;
+    ASSIGN_OR_RETURN(Tensor out, backend_->Alloc(rows, cols));
+    int64_t at = 0;
+    for (const auto& [name, r] : parts) {
+      ASSIGN_OR_RETURN(Tensor part, Get(name, r, cols));
+      backend_->Copy(part, out.RowSlice(at, at + r));
+      at += r;
+    }
+    RETURN_IF_ERROR(backend_->Synchronize());  // the parts are freed on return
+    return out;
+  }
+
   absl::StatusOr<Linear> GetLinear(const std::string& prefix, int64_t out, int64_t in, bool bias) {
     Linear l;
     ASSIGN_OR_RETURN(l.w, Get(prefix + ".weight", out, in));
@@ -423,14 +441,12 @@ struct OpenVlaModel::Impl {
 
       const LlamaLayer& ly = layers[l];
       ASSIGN_OR_RETURN(Tensor h, Alloc(M, d));
-      ASSIGN_OR_RETURN(Tensor q, Alloc(M, d));
-      ASSIGN_OR_RETURN(Tensor k, Alloc(M, kvd));
-      ASSIGN_OR_RETURN(Tensor v, Alloc(M, kvd));
+      ASSIGN_OR_RETURN(Tensor qkv, Alloc(M, d + 2 * kvd));
       ASSIGN_OR_RETURN(Tensor attn, Alloc(M, d));
       be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
-      be->MatMul(h, ly.wq, Tensor(), q);
-      be->MatMul(h, ly.wk, Tensor(), k);
-      be->MatMul(h, ly.wv, Tensor(), v);
+      be->MatMul(h, ly.wqkv, Tensor(), qkv);
+      const Tensor q = qkv.ColSlice(0, d), k = qkv.ColSlice(d, d + kvd),
+                   v = qkv.ColSlice(d + kvd, d + 2 * kvd);
       be->Rope(q, pos, t.head_dim(), t.rope_theta);
       be->Rope(k, pos, t.head_dim(), t.rope_theta);
 
@@ -463,11 +479,11 @@ struct OpenVlaModel::Impl {
       be->MatMul(attn, ly.wo, Tensor(), o);
       be->Add(x, o);
       be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
-      ASSIGN_OR_RETURN(Tensor g, Alloc(M, t.intermediate_size));
-      ASSIGN_OR_RETURN(Tensor u, Alloc(M, t.intermediate_size));
-      be->MatMul(h, ly.gate, Tensor(), g);
-      be->MatMul(h, ly.up, Tensor(), u);
-      be->SiluMul(g, u, g);
+      const int64_t m = t.intermediate_size;
+      ASSIGN_OR_RETURN(Tensor gu, Alloc(M, 2 * m));
+      ASSIGN_OR_RETURN(Tensor g, Alloc(M, m));
+      be->MatMul(h, ly.gate_up, Tensor(), gu);
+      be->SiluMul(gu.ColSlice(0, m), gu.ColSlice(m, 2 * m), g);
       be->MatMul(g, ly.down, Tensor(), o);
       be->Add(x, o);
       Dump(absl::StrCat("llm.l", l, ".out"), x);
@@ -589,39 +605,35 @@ struct OpenVlaModel::Impl {
     }
     ASSIGN_OR_RETURN(Tensor x, Alloc(B, d));
     be->EmbedRows(embed, ids, x);
+    const int64_t m = t.intermediate_size;
     ASSIGN_OR_RETURN(Tensor h, Alloc(B, d));
-    ASSIGN_OR_RETURN(Tensor q, Alloc(B, d));
-    ASSIGN_OR_RETURN(Tensor k, Alloc(B, kvd));
-    ASSIGN_OR_RETURN(Tensor v, Alloc(B, kvd));
+    ASSIGN_OR_RETURN(Tensor qkv, Alloc(B, d + 2 * kvd));
     ASSIGN_OR_RETURN(Tensor attn, Alloc(B, d));
     ASSIGN_OR_RETURN(Tensor o, Alloc(B, d));
-    ASSIGN_OR_RETURN(Tensor g, Alloc(B, t.intermediate_size));
-    ASSIGN_OR_RETURN(Tensor u, Alloc(B, t.intermediate_size));
+    ASSIGN_OR_RETURN(Tensor gu, Alloc(B, 2 * m));
+    ASSIGN_OR_RETURN(Tensor g, Alloc(B, m));
+    const Tensor q = qkv.ColSlice(0, d), k = qkv.ColSlice(d, d + kvd),
+                 v = qkv.ColSlice(d + kvd, d + 2 * kvd);
     AttentionShape as{t.num_attention_heads, t.num_key_value_heads, t.head_dim(),
                       1.0f / std::sqrt(static_cast<float>(t.head_dim())), true};
+    std::vector<std::vector<uint8_t>> visible(B);
+    std::vector<DecodeSession> sessions(B);
     for (int l = 0; l < t.num_hidden_layers; ++l) {
       const LlamaLayer& ly = layers[l];
       be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
-      be->MatMul(h, ly.wq, Tensor(), q);
-      be->MatMul(h, ly.wk, Tensor(), k);
-      be->MatMul(h, ly.wv, Tensor(), v);
+      be->MatMul(h, ly.wqkv, Tensor(), qkv);
       be->Rope(q, pos, t.head_dim(), t.rope_theta);
       be->Rope(k, pos, t.head_dim(), t.rope_theta);
       for (int64_t i = 0; i < B; ++i) {
-        const int p = pos[i];
-        Tensor kc = items[i].kv->k(l).RowSlice(0, p + 1), vc = items[i].kv->v(l).RowSlice(0, p + 1);
-        be->Copy(k.RowSlice(i, i + 1), kc.RowSlice(p, p + 1));
-        be->Copy(v.RowSlice(i, i + 1), vc.RowSlice(p, p + 1));
-        const std::vector<uint8_t> visible = VisibleKeys(items[i].plan, l, p + 1);
-        be->Attention(q.RowSlice(i, i + 1), std::span<const int32_t>(&pos[i], 1), kc, vc, visible,
-                      as, attn.RowSlice(i, i + 1));
+        visible[i] = VisibleKeys(items[i].plan, l, pos[i] + 1);
+        sessions[i] = DecodeSession{items[i].kv->k(l), items[i].kv->v(l), pos[i], visible[i]};
       }
+      be->DecodeAttention(q, k, v, sessions, as, attn);
       be->MatMul(attn, ly.wo, Tensor(), o);
       be->Add(x, o);
       be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
-      be->MatMul(h, ly.gate, Tensor(), g);
-      be->MatMul(h, ly.up, Tensor(), u);
-      be->SiluMul(g, u, g);
+      be->MatMul(h, ly.gate_up, Tensor(), gu);
+      be->SiluMul(gu.ColSlice(0, m), gu.ColSlice(m, 2 * m), g);
       be->MatMul(g, ly.down, Tensor(), o);
       be->Add(x, o);
     }
@@ -693,12 +705,14 @@ absl::StatusOr<std::unique_ptr<OpenVlaModel>> OpenVlaModel::Load(
     LlamaLayer ly;
     ASSIGN_OR_RETURN(ly.in_norm, wl.Get(p + "input_layernorm.weight", 1, d));
     ASSIGN_OR_RETURN(ly.post_norm, wl.Get(p + "post_attention_layernorm.weight", 1, d));
-    ASSIGN_OR_RETURN(ly.wq, wl.Get(p + "self_attn.q_proj.weight", d, d));
-    ASSIGN_OR_RETURN(ly.wk, wl.Get(p + "self_attn.k_proj.weight", kvd, d));
-    ASSIGN_OR_RETURN(ly.wv, wl.Get(p + "self_attn.v_proj.weight", kvd, d));
+    ASSIGN_OR_RETURN(ly.wqkv, wl.GetStacked({{p + "self_attn.q_proj.weight", d},
+                                             {p + "self_attn.k_proj.weight", kvd},
+                                             {p + "self_attn.v_proj.weight", kvd}},
+                                            d));
     ASSIGN_OR_RETURN(ly.wo, wl.Get(p + "self_attn.o_proj.weight", d, d));
-    ASSIGN_OR_RETURN(ly.gate, wl.Get(p + "mlp.gate_proj.weight", t.intermediate_size, d));
-    ASSIGN_OR_RETURN(ly.up, wl.Get(p + "mlp.up_proj.weight", t.intermediate_size, d));
+    ASSIGN_OR_RETURN(ly.gate_up, wl.GetStacked({{p + "mlp.gate_proj.weight", t.intermediate_size},
+                                                {p + "mlp.up_proj.weight", t.intermediate_size}},
+                                               d));
     ASSIGN_OR_RETURN(ly.down, wl.Get(p + "mlp.down_proj.weight", d, t.intermediate_size));
     impl->layers.push_back(std::move(ly));
   }
