@@ -3,16 +3,23 @@
 // next to the allowed one. CPU fp32 tolerances: per-stage relative error <= 1e-4 (max abs
 // difference over max abs reference value), identical tokens wherever the reference's top-1/top-2
 // logit gap exceeds the logit tolerance, actions within 1e-6.
+//
+// The data are committed in tests/golden/data/ (format 2, see tests/golden/README.md); the
+// environment variable VLA_GOLDEN_DATA points the tests at another directory of the same layout
+// (deploy/test.sh runs them on the files it regenerates). Missing data are a failure, never a
+// skip.
 #include <gtest/gtest.h>
-
 #include <unistd.h>
 
+#include <algorithm>
 #include <cmath>
-#include <cstring>
 #include <cstdio>
+#include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <memory>
 
 #include "engine/backend.h"
 #include "engine/checkpoint/model_config.h"
@@ -27,9 +34,17 @@ namespace vla {
 namespace {
 namespace fs = std::filesystem;
 
-const fs::path kData = fs::path(VLA_SOURCE_DIR) / "tests/golden/data";
 constexpr double kStageTol = 1e-4;
 constexpr double kActionTol = 1e-6;
+constexpr int kImage = 224;
+constexpr int kActionDim = 7;
+
+// $VLA_GOLDEN_DATA, else the committed tests/golden/data.
+fs::path GoldenData() {
+  const char* env = std::getenv("VLA_GOLDEN_DATA");
+  if (env != nullptr && *env != '\0') return fs::path(env);
+  return fs::path(VLA_SOURCE_DIR) / "tests/golden/data";
+}
 
 double RelErr(const std::vector<float>& got, const std::vector<float>& want) {
   double diff = 0, ref = 0;
@@ -46,14 +61,155 @@ std::vector<float> HostCopy(Backend& be, const Tensor& t) {
   return v;
 }
 
+// Rows [begin, end) of a row-major [rows, cols] matrix.
+std::vector<float> Rows(const std::vector<float>& m, size_t cols, size_t begin, size_t end) {
+  if (end * cols > m.size()) return {};
+  return std::vector<float>(m.begin() + begin * cols, m.begin() + end * cols);
+}
+
+const checkpoint::TensorView* Find(const checkpoint::SafetensorsFile& f, const std::string& name) {
+  const checkpoint::TensorView* t = f.Find(name);
+  EXPECT_NE(t, nullptr) << name << " missing from the case file";
+  return t;
+}
+
+std::vector<float> F32(const checkpoint::SafetensorsFile& f, const std::string& name) {
+  const checkpoint::TensorView* t = Find(f, name);
+  if (t == nullptr) return {};
+  auto v = checkpoint::ToFloat32(*t);
+  EXPECT_TRUE(v.ok());
+  return v.ok() ? *v : std::vector<float>{};
+}
+
+template <typename T>
+std::vector<T> Raw(const checkpoint::SafetensorsFile& f, const std::string& name, DType dtype,
+                   const char* dtype_name) {
+  const checkpoint::TensorView* t = Find(f, name);
+  if (t == nullptr) return {};
+  EXPECT_TRUE(t->dtype == dtype) << name << " must be an " << dtype_name << " tensor";
+  if (t->dtype != dtype) return {};
+  std::vector<T> v(t->numel());
+  std::memcpy(v.data(), t->data, v.size() * sizeof(T));
+  return v;
+}
+std::vector<int64_t> I64(const checkpoint::SafetensorsFile& f, const std::string& name) {
+  return Raw<int64_t>(f, name, DType::kI64, "I64");
+}
+std::vector<double> F64(const checkpoint::SafetensorsFile& f, const std::string& name) {
+  return Raw<double>(f, name, DType::kF64, "F64");
+}
+
+openvla::RgbImage Image(const checkpoint::SafetensorsFile& f, const std::string& name) {
+  openvla::RgbImage rgb;
+  const checkpoint::TensorView* t = f.Find(name);
+  if (t == nullptr) return rgb;
+  EXPECT_TRUE(t->dtype == DType::kU8 && t->shape.size() == 3 && t->shape[2] == 3) << name;
+  rgb.height = static_cast<int>(t->shape[0]);
+  rgb.width = static_cast<int>(t->shape[1]);
+  rgb.pixels.assign(t->data, t->data + t->nbytes);
+  return rgb;
+}
+
+// One case file with the reference tensors that format 2 stores without duplication rebuilt:
+// pixel_values from pixel_lut and the resized image, fused = concat(dino, siglip),
+// inputs_embeds = [text row 0, projector, text rows 1..].
+struct GoldenCase {
+  int index = 0;
+  std::unique_ptr<checkpoint::SafetensorsFile> file;
+  std::string instruction, unnorm_key;
+  std::vector<int> ids;
+  openvla::RgbImage input;
+  std::vector<uint8_t> resized;  // reference resize [224, 224, 3]
+  std::vector<float> pixel_values, dino, siglip, fused, projector, inputs_embeds;
+  std::vector<std::vector<float>> layer_out;  // hidden_states.1 .. L-1
+  std::vector<float> final_norm_last, prefill_logits, topk, gaps;
+  std::vector<int64_t> topk_ids, tokens;
+  std::vector<double> action_norm, action;
+};
+
+absl::StatusOr<GoldenCase> LoadCase(const fs::path& dir, int c, int num_layers, int hidden) {
+  GoldenCase g;
+  g.index = c;
+  const std::string name = "case" + std::to_string(c) + ".safetensors.gz";
+  auto bytes = checkpoint::ReadGzipFile((dir / name).string());
+  if (!bytes.ok()) return bytes.status();
+  auto file = checkpoint::SafetensorsFile::FromBuffer(std::move(*bytes), name);
+  if (!file.ok()) return file.status();
+  g.file = std::move(*file);
+  const auto& f = *g.file;
+  const auto& md = f.metadata();
+  for (const char* key : {"golden_format_version", "instruction", "unnorm_key", "input_ids"}) {
+    if (!md.count(key)) return absl::InvalidArgumentError(name + ": no metadata " + key);
+  }
+  if (md.at("golden_format_version") != "2") {
+    return absl::InvalidArgumentError(name + ": golden format " + md.at("golden_format_version") +
+                                      ", this test reads format 2");
+  }
+  g.instruction = md.at("instruction");
+  g.unnorm_key = md.at("unnorm_key");
+  g.ids = nlohmann::json::parse(md.at("input_ids")).get<std::vector<int>>();
+
+  g.input = Image(f, "input_image");
+  const openvla::RgbImage resized =
+      f.Find("resized_image") != nullptr ? Image(f, "resized_image") : g.input;
+  if (resized.width != kImage || resized.height != kImage) {
+    return absl::InvalidArgumentError(name + ": no 224x224 image for pixel_values");
+  }
+  g.resized = resized.pixels;
+  const std::vector<float> lut = F32(f, "pixel_lut");  // [6, 256]
+  if (lut.size() != 6 * 256) return absl::InvalidArgumentError(name + ": pixel_lut not [6,256]");
+  const size_t plane = static_cast<size_t>(kImage) * kImage;
+  g.pixel_values.resize(6 * plane);
+  for (size_t ch = 0; ch < 6; ++ch) {
+    for (size_t p = 0; p < plane; ++p) {
+      g.pixel_values[ch * plane + p] = lut[ch * 256 + g.resized[p * 3 + ch % 3]];
+    }
+  }
+
+  g.dino = F32(f, "dino");
+  g.siglip = F32(f, "siglip");
+  const size_t P = openvla::kNumVisualTokens;
+  if (g.dino.size() % P != 0 || g.siglip.size() % P != 0) {
+    return absl::InvalidArgumentError(name + ": dino/siglip are not [256, D]");
+  }
+  const size_t dd = g.dino.size() / P, ds = g.siglip.size() / P;
+  for (size_t r = 0; r < P; ++r) {
+    g.fused.insert(g.fused.end(), g.dino.begin() + r * dd, g.dino.begin() + (r + 1) * dd);
+    g.fused.insert(g.fused.end(), g.siglip.begin() + r * ds, g.siglip.begin() + (r + 1) * ds);
+  }
+  g.projector = F32(f, "projector");
+  const std::vector<float> text = F32(f, "inputs_embeds.text");  // [1 + T, hidden]
+  if (g.projector.size() != P * hidden || text.size() != (g.ids.size()) * hidden) {
+    return absl::InvalidArgumentError(name + ": projector / inputs_embeds.text shapes");
+  }
+  g.inputs_embeds.assign(text.begin(), text.begin() + hidden);
+  g.inputs_embeds.insert(g.inputs_embeds.end(), g.projector.begin(), g.projector.end());
+  g.inputs_embeds.insert(g.inputs_embeds.end(), text.begin() + hidden, text.end());
+
+  for (int l = 1; l < num_layers; ++l)
+    g.layer_out.push_back(F32(f, "hidden_states." + std::to_string(l)));
+  g.final_norm_last = F32(f, "hidden_states." + std::to_string(num_layers) + ".last");
+  g.prefill_logits = F32(f, "prefill_logits");
+  g.topk = F32(f, "decode_logits_topk");
+  g.topk_ids = I64(f, "decode_logits_topk_ids");
+  g.tokens = I64(f, "tokens");
+  g.gaps = F32(f, "logit_gaps");
+  g.action_norm = F64(f, "action_norm");
+  g.action = F64(f, "action");
+  if (g.tokens.size() != kActionDim || g.gaps.size() != kActionDim ||
+      g.topk.size() != g.topk_ids.size() || g.topk.size() % kActionDim != 0) {
+    return absl::InvalidArgumentError(name + ": token/top-k tensors have unexpected shapes");
+  }
+  return g;
+}
+
 class GoldenTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    dir_ = kData / "v1";
-    if (!fs::exists(dir_ / "model.safetensors.gz")) {
-      GTEST_SKIP() << "golden data absent at " << dir_
-                   << " (run tests/golden/make_golden.py where torch/timm/transformers exist)";
-    }
+    dir_ = GoldenData() / "v2";
+    ASSERT_TRUE(fs::exists(dir_ / "model.safetensors.gz"))
+        << "golden data absent at " << dir_
+        << " (committed in the repository; tests/golden/make_golden.py regenerates it)";
     tmp_ = fs::temp_directory_path() / ("vla_golden_" + std::to_string(::getpid()));
     fs::create_directories(tmp_);
     auto raw = checkpoint::ReadGzipFile((dir_ / "model.safetensors.gz").string());
@@ -64,162 +220,294 @@ class GoldenTest : public ::testing::Test {
     auto model = openvla::OpenVlaModel::Create(tmp_.string(), backend_.get());
     ASSERT_TRUE(model.ok()) << model.status();
     model_ = std::move(*model);
+    std::ifstream in(dir_ / "cases.json");
+    ASSERT_TRUE(in.good()) << dir_ / "cases.json";
+    index_ = nlohmann::json::parse(in);
   }
   void TearDown() override {
     if (!tmp_.empty()) fs::remove_all(tmp_);
   }
 
+  int NumLayers() const { return model_->config().text.num_hidden_layers; }
+  int Hidden() const { return model_->config().text.hidden_size; }
+
   // Reports and checks one stage.
   void Stage(const std::string& label, const std::vector<float>& got,
              const std::vector<float>& want, double tol = kStageTol) {
     ASSERT_EQ(got.size(), want.size()) << label;
+    ASSERT_FALSE(want.empty()) << label;
     const double e = RelErr(got, want);
     std::printf("  %-28s worst relative error %.3e (allowed %.0e)\n", label.c_str(), e, tol);
     EXPECT_LE(e, tol) << label;
     worst_[label] = std::max(worst_[label], e);
+    allowed_[label] = tol;
+  }
+
+  void PrintWorst(const char* what, int n) {
+    std::printf("worst per stage over %d %s:\n", n, what);
+    for (const auto& [k, v] : worst_) {
+      std::printf("  %-28s %.3e (allowed %.0e)\n", k.c_str(), v, allowed_[k]);
+    }
+  }
+
+  // The engine's preprocessing of a case image: PIL bicubic resize + the two normalisations.
+  std::vector<float> Preprocess(const GoldenCase& g) {
+    auto resized = openvla::ResizeBicubicPil(g.input, kImage, kImage);
+    EXPECT_TRUE(resized.ok());
+    if (!resized.ok()) return {};
+    // The resize is compared as its own stage: the bytes must be identical to PIL's.
+    size_t differ = 0;
+    int worst = 0;
+    for (size_t i = 0; i < g.resized.size(); ++i) {
+      const int d = std::abs(static_cast<int>(resized->pixels[i]) - g.resized[i]);
+      differ += d != 0;
+      worst = std::max(worst, d);
+    }
+    std::printf("  %-28s %zu of %zu bytes differ, worst by %d (allowed 0)\n",
+                "resize (PIL bicubic)", differ, g.resized.size(), worst);
+    EXPECT_EQ(differ, 0u) << "resize of case " << g.index;
+    auto px = openvla::NormalizeForTowers(*resized);
+    EXPECT_TRUE(px.ok());
+    return px.ok() ? *px : std::vector<float>{};
+  }
+
+  // Checks the generated tokens against the reference (stopping at a near-tie flip).
+  void CheckTokens(const GoldenCase& g, const std::vector<int>& tokens) {
+    ASSERT_EQ(tokens.size(), static_cast<size_t>(kActionDim));
+    for (int k = 0; k < kActionDim; ++k) {
+      if (g.gaps[k] > 1e-3) {
+        EXPECT_EQ(tokens[k], g.tokens[k])
+            << "case " << g.index << " token " << k << " (gap " << g.gaps[k] << ")";
+      } else if (tokens[k] != g.tokens[k]) {
+        std::printf("  token %d differs on a near-tie (gap %.2e): stopping token comparison\n", k,
+                    g.gaps[k]);
+        break;
+      }
+      if (tokens[k] != g.tokens[k]) break;  // later tokens depend on this one
+    }
+    const bool same = std::equal(tokens.begin(), tokens.end(), g.tokens.begin());
+    std::printf("  tokens %s\n", same ? "identical" : "DIFFER");
+  }
+
+  std::shared_ptr<kv_cache::KvPool> Pool() {
+    return kv_cache::KvPool::Create(backend_.get(), 1LL << 30);
   }
 
   fs::path dir_, tmp_;
   std::unique_ptr<Backend> backend_;
   std::unique_ptr<openvla::OpenVlaModel> model_;
-  std::map<std::string, double> worst_;
+  nlohmann::json index_;
+  std::map<std::string, double> worst_, allowed_;
 };
-
-std::vector<float> F32(const checkpoint::SafetensorsFile& f, const std::string& name) {
-  const checkpoint::TensorView* t = f.Find(name);
-  EXPECT_NE(t, nullptr) << name;
-  if (t == nullptr) return {};
-  auto v = checkpoint::ToFloat32(*t);
-  EXPECT_TRUE(v.ok());
-  return *v;
-}
-
-std::vector<int64_t> I64(const checkpoint::SafetensorsFile& f, const std::string& name) {
-  const checkpoint::TensorView* t = f.Find(name);
-  EXPECT_TRUE(t != nullptr && t->dtype == DType::kI64) << name << " must be an I64 tensor";
-  if (t != nullptr && t->dtype != DType::kI64) t = nullptr;
-  std::vector<int64_t> v(t ? t->numel() : 0);
-  if (t) std::memcpy(v.data(), t->data, v.size() * 8);
-  return v;
-}
-
-std::vector<double> F64(const checkpoint::SafetensorsFile& f, const std::string& name) {
-  const checkpoint::TensorView* t = f.Find(name);
-  EXPECT_TRUE(t != nullptr && t->dtype == DType::kF64) << name << " must be an F64 tensor";
-  if (t != nullptr && t->dtype != DType::kF64) t = nullptr;
-  std::vector<double> v(t ? t->numel() : 0);
-  if (t) std::memcpy(v.data(), t->data, v.size() * 8);
-  return v;
-}
 
 TEST_F(GoldenTest, EveryStageOfEveryCaseMatchesTheReference) {
   const auto& cfg = model_->config();
-  int cases = 0;
-  for (int c = 0; fs::exists(dir_ / ("case" + std::to_string(c) + ".safetensors.gz")); ++c, ++cases) {
-    auto bytes = checkpoint::ReadGzipFile((dir_ / ("case" + std::to_string(c) + ".safetensors.gz")).string());
-    ASSERT_TRUE(bytes.ok());
-    auto file = checkpoint::SafetensorsFile::FromBuffer(std::move(*bytes), "case" + std::to_string(c));
-    ASSERT_TRUE(file.ok()) << file.status();
-    const auto& g = **file;
-    const std::string unnorm_key = g.metadata().at("unnorm_key");
-    std::printf("case %d: \"%s\" (%s)\n", c, g.metadata().at("instruction").c_str(), unnorm_key.c_str());
+  const int L = NumLayers(), d = Hidden();
+  const int num_cases = static_cast<int>(index_["cases"].size());
+  ASSERT_GE(num_cases, 5);
+  for (int c = 0; c < num_cases; ++c) {
+    auto loaded = LoadCase(dir_, c, L, d);
+    ASSERT_TRUE(loaded.ok()) << loaded.status();
+    const GoldenCase& g = *loaded;
+    std::printf("case %d: \"%s\" (%s), %zu ids\n", c, g.instruction.c_str(), g.unnorm_key.c_str(),
+                g.ids.size());
+    EXPECT_EQ(g.ids, index_["cases"][c]["input_ids"].get<std::vector<int>>());
 
-    // Preprocessing: PIL bicubic resize + the two normalisations.
-    const checkpoint::TensorView* img = g.Find("input_image");
-    ASSERT_NE(img, nullptr);
-    openvla::RgbImage rgb;
-    rgb.height = static_cast<int>(img->shape[0]);
-    rgb.width = static_cast<int>(img->shape[1]);
-    rgb.pixels.assign(img->data, img->data + img->nbytes);
-    auto resized = openvla::ResizeBicubicPil(rgb, 224, 224);
-    ASSERT_TRUE(resized.ok());
-    auto px = openvla::NormalizeForTowers(*resized);
-    ASSERT_TRUE(px.ok());
-    Stage("pixel_values", *px, F32(g, "pixel_values"));
+    const std::vector<float> px = Preprocess(g);
+    Stage("pixel_values", px, g.pixel_values);
 
     // Vision, projector and the LLM stages through the dump hook.
     std::map<std::string, std::vector<float>> dumped;
     model_->set_dump([&](std::string_view name, const Tensor& t) {
       dumped[std::string(name)] = HostCopy(*backend_, t);
     });
-    std::vector<const std::vector<float>*> pxs = {&*px};
+    std::vector<const std::vector<float>*> pxs = {&px};
     auto visual = model_->EncodeImages(pxs);
     ASSERT_TRUE(visual.ok()) << visual.status();
-    Stage("dino", dumped["vit.dino.out"], F32(g, "dino"));
-    Stage("siglip", dumped["vit.siglip.out"], F32(g, "siglip"));
-    Stage("fused", dumped["vit.fused"], F32(g, "fused"));
-    Stage("projector", dumped["projector.out"], F32(g, "projector"));
+    Stage("dino", dumped["vit.dino.out"], g.dino);
+    Stage("siglip", dumped["vit.siglip.out"], g.siglip);
+    Stage("fused", dumped["vit.fused"], g.fused);
+    Stage("projector", dumped["projector.out"], g.projector);
 
-    auto ids64 = nlohmann::json::parse(g.metadata().at("input_ids")).get<std::vector<int>>();
-    const int N = openvla::OpenVlaModel::PromptLength(static_cast<int>(ids64.size()));
-    const int L = cfg.text.num_hidden_layers;
-    auto pool = kv_cache::KvPool::Create(backend_.get(), 1LL << 30);
-    auto kv = pool->Acquire(L, N + 7, cfg.text.num_key_value_heads * cfg.text.head_dim());
+    const int N = openvla::OpenVlaModel::PromptLength(static_cast<int>(g.ids.size()));
+    auto pool = Pool();
+    ASSERT_NE(pool, nullptr);
+    const int kv_width = cfg.text.num_key_value_heads * cfg.text.head_dim();
+    auto kv = pool->Acquire(L, N + kActionDim, kv_width);
     ASSERT_TRUE(kv.ok());
-    openvla::PrefillItem item;
-    item.kv = kv->get();
-    item.visual = *visual;
-    item.text_ids = ids64;
     std::vector<openvla::PrefillItem> items(1);
-    items[0] = std::move(item);
+    items[0].kv = kv->get();
+    items[0].visual = *visual;
+    items[0].text_ids = g.ids;
     ASSERT_TRUE(model_->Prefill(items).ok());
-    Stage("inputs_embeds", dumped["llm.inputs_embeds"], F32(g, "hidden_states.0"));
+    Stage("inputs_embeds", dumped["llm.inputs_embeds"], g.inputs_embeds);
     for (int l = 0; l + 1 < L; ++l) {
       Stage("llm.layer" + std::to_string(l), dumped["llm.l" + std::to_string(l) + ".out"],
-            F32(g, "hidden_states." + std::to_string(l + 1)));
+            g.layer_out[l]);
     }
-    // hidden_states.L is the final norm of every position; the engine normalises only the
-    // last row, which is compared with the reference's last row.
-    const std::vector<float> last_norm_ref = F32(g, "hidden_states." + std::to_string(L));
-    std::vector<float> last_row(last_norm_ref.end() - cfg.text.hidden_size, last_norm_ref.end());
-    Stage("final_norm(last)", dumped["llm.final_norm"], last_row);
-    Stage("prefill_logits", items[0].last_logits, F32(g, "prefill_logits"));
+    // hidden_states.L is the final norm; the engine normalises only the last row, which is what
+    // the reference stores.
+    Stage("final_norm(last)", dumped["llm.final_norm"], g.final_norm_last);
+    Stage("prefill_logits", items[0].last_logits, g.prefill_logits);
+    model_->set_dump(nullptr);
 
     // Greedy tokens with the KV cache, through the engine's own generation loop.
-    std::vector<openvla::DecodeItem> d(1);
-    d[0].kv = kv->get();
-    d[0].token = items[0].next_token;
-    d[0].position = N;
+    std::vector<openvla::DecodeItem> dec(1);
+    dec[0].kv = kv->get();
+    dec[0].token = items[0].next_token;
+    dec[0].position = N;
     std::vector<std::vector<int>> generated;
-    ASSERT_TRUE(model_->GreedyDecode(d, 7, &generated).ok());
-    const std::vector<int>& tokens = generated[0];
-    const auto want_tokens = I64(g, "tokens");
-    const auto gaps = F32(g, "logit_gaps");
-    ASSERT_EQ(want_tokens.size(), 7u);
-    for (int k = 0; k < 7; ++k) {
-      if (gaps[k] > 1e-3) {
-        EXPECT_EQ(tokens[k], want_tokens[k]) << "case " << c << " token " << k << " (gap " << gaps[k] << ")";
-      } else if (tokens[k] != want_tokens[k]) {
-        std::printf("  token %d differs on a near-tie (gap %.2e): stopping token comparison\n", k, gaps[k]);
-        break;
+    ASSERT_TRUE(model_->GreedyDecode(dec, kActionDim, &generated).ok());
+    CheckTokens(g, generated[0]);
+
+    // Decode logits: a second cache fed the reference's tokens (teacher forcing), each step's
+    // logits at the reference's top-k ids.
+    auto kv2 = pool->Acquire(L, N + kActionDim, kv_width);
+    ASSERT_TRUE(kv2.ok());
+    std::vector<openvla::PrefillItem> again(1);
+    again[0].kv = kv2->get();
+    again[0].visual = *visual;
+    again[0].text_ids = g.ids;
+    ASSERT_TRUE(model_->Prefill(again).ok());
+    const size_t topk = g.topk.size() / kActionDim;
+    std::vector<float> got_top, want_top;
+    for (int k = 1; k < kActionDim; ++k) {
+      std::vector<openvla::DecodeItem> step(1);
+      step[0].kv = kv2->get();
+      step[0].token = static_cast<int>(g.tokens[k - 1]);
+      step[0].position = N + k - 1;
+      step[0].want_logits = true;
+      ASSERT_TRUE(model_->Decode(step).ok());
+      for (size_t j = 0; j < topk; ++j) {
+        got_top.push_back(step[0].logits[g.topk_ids[k * topk + j]]);
+        want_top.push_back(g.topk[k * topk + j]);
       }
-      if (tokens[k] != want_tokens[k]) break;  // later tokens depend on this one
     }
-    std::printf("  tokens %s\n", tokens == std::vector<int>(want_tokens.begin(), want_tokens.end()) ? "identical" : "DIFFER");
+    Stage("decode_logits(top" + std::to_string(topk) + ")", got_top, want_top);
 
     // Action decoding of the reference's tokens (independent of any token flip above).
-    auto act = openvla::DecodeActionTokens(std::vector<int>(want_tokens.begin(), want_tokens.end()),
-                                           cfg, unnorm_key);
+    auto act = openvla::DecodeActionTokens(std::vector<int>(g.tokens.begin(), g.tokens.end()), cfg,
+                                           g.unnorm_key);
     ASSERT_TRUE(act.ok()) << act.status();
-    const auto want_norm = F64(g, "action_norm"), want_act = F64(g, "action");
     double worst = 0;
-    for (int k = 0; k < 7; ++k) {
-      worst = std::max({worst, std::fabs(act->normalized[k] - want_norm[k]),
-                        std::fabs(act->action[k] - want_act[k])});
+    for (int k = 0; k < kActionDim; ++k) {
+      worst = std::max({worst, std::fabs(act->normalized[k] - g.action_norm[k]),
+                        std::fabs(act->action[k] - g.action[k])});
     }
     std::printf("  %-28s worst absolute error %.3e (allowed %.0e)\n", "action", worst, kActionTol);
     EXPECT_LE(worst, kActionTol);
+    worst_["action (absolute)"] = std::max(worst_["action (absolute)"], worst);
+    allowed_["action (absolute)"] = kActionTol;
   }
-  EXPECT_GE(cases, 4);
-  std::printf("worst per stage over %d cases:\n", cases);
-  for (const auto& [k, v] : worst_) std::printf("  %-28s %.3e\n", k.c_str(), v);
+  PrintWorst("cases", num_cases);
+}
+
+// Several single cases through one batched forward: EncodeImages of B images, one Prefill of B
+// prompts of different lengths, batched decode passes. Each item must equal its single-case
+// reference at the same tolerances.
+TEST_F(GoldenTest, BatchedCasesMatchTheirSingleCaseReferences) {
+  const auto& cfg = model_->config();
+  const int L = NumLayers(), d = Hidden();
+  ASSERT_TRUE(index_.contains("batches") && !index_["batches"].empty())
+      << "cases.json lists no batched case";
+  int batches = 0;
+  for (const auto& b : index_["batches"]) {
+    const std::vector<int> members = b["cases"].get<std::vector<int>>();
+    ASSERT_GE(members.size(), 2u);
+    const size_t B = members.size();
+    std::vector<GoldenCase> g;
+    std::printf("batch of cases");
+    for (int c : members) {
+      auto loaded = LoadCase(dir_, c, L, d);
+      ASSERT_TRUE(loaded.ok()) << loaded.status();
+      g.push_back(std::move(*loaded));
+      std::printf(" %d", c);
+    }
+    std::printf(" (one EncodeImages, one Prefill, batched decode)\n");
+
+    std::vector<std::vector<float>> px(B);
+    std::vector<const std::vector<float>*> pxs;
+    for (size_t i = 0; i < B; ++i) {
+      px[i] = Preprocess(g[i]);
+      Stage("batch pixel_values", px[i], g[i].pixel_values);
+      pxs.push_back(&px[i]);
+    }
+    std::map<std::string, std::vector<float>> dumped;
+    model_->set_dump([&](std::string_view name, const Tensor& t) {
+      dumped[std::string(name)] = HostCopy(*backend_, t);
+    });
+    auto visual = model_->EncodeImages(pxs);
+    ASSERT_TRUE(visual.ok()) << visual.status();
+    ASSERT_EQ(visual->rows(), static_cast<int64_t>(B) * openvla::kNumVisualTokens);
+    const size_t P = openvla::kNumVisualTokens;
+    for (size_t i = 0; i < B; ++i) {
+      const auto slice = [&](const char* name, size_t cols) {
+        return Rows(dumped[name], cols, i * P, (i + 1) * P);
+      };
+      Stage("batch dino", slice("vit.dino.out", cfg.dino.embed_dim), g[i].dino);
+      Stage("batch siglip", slice("vit.siglip.out", cfg.siglip.embed_dim), g[i].siglip);
+      Stage("batch fused", slice("vit.fused", cfg.dino.embed_dim + cfg.siglip.embed_dim),
+            g[i].fused);
+      Stage("batch projector", slice("projector.out", d), g[i].projector);
+    }
+
+    auto pool = Pool();
+    ASSERT_NE(pool, nullptr);
+    const int kv_width = cfg.text.num_key_value_heads * cfg.text.head_dim();
+    std::vector<std::unique_ptr<kv_cache::KvCache>> kvs;
+    std::vector<openvla::PrefillItem> items(B);
+    std::vector<int> N(B);
+    for (size_t i = 0; i < B; ++i) {
+      N[i] = openvla::OpenVlaModel::PromptLength(static_cast<int>(g[i].ids.size()));
+      auto kv = pool->Acquire(L, N[i] + kActionDim, kv_width);
+      ASSERT_TRUE(kv.ok());
+      kvs.push_back(std::move(*kv));
+      items[i].kv = kvs.back().get();
+      items[i].visual = visual->RowSlice(i * P, (i + 1) * P);
+      items[i].text_ids = g[i].ids;
+    }
+    ASSERT_TRUE(model_->Prefill(items).ok());
+    size_t row = 0;
+    for (size_t i = 0; i < B; ++i) {
+      const size_t n = N[i];
+      Stage("batch inputs_embeds", Rows(dumped["llm.inputs_embeds"], d, row, row + n),
+            g[i].inputs_embeds);
+      for (int l = 0; l + 1 < L; ++l) {
+        Stage("batch llm.layer" + std::to_string(l),
+              Rows(dumped["llm.l" + std::to_string(l) + ".out"], d, row, row + n),
+              g[i].layer_out[l]);
+      }
+      Stage("batch final_norm(last)", Rows(dumped["llm.final_norm"], d, i, i + 1),
+            g[i].final_norm_last);
+      Stage("batch prefill_logits", items[i].last_logits, g[i].prefill_logits);
+      row += n;
+    }
+    model_->set_dump(nullptr);
+
+    std::vector<openvla::DecodeItem> dec(B);
+    for (size_t i = 0; i < B; ++i) {
+      dec[i].kv = kvs[i].get();
+      dec[i].token = items[i].next_token;
+      dec[i].position = N[i];
+    }
+    std::vector<std::vector<int>> generated;
+    ASSERT_TRUE(model_->GreedyDecode(dec, kActionDim, &generated).ok());
+    ASSERT_EQ(generated.size(), B);
+    for (size_t i = 0; i < B; ++i) {
+      std::printf("  item %zu (case %d):", i, members[i]);
+      CheckTokens(g[i], generated[i]);
+      EXPECT_EQ(generated[i], b["tokens"][i].get<std::vector<int>>()) << "cases.json batch tokens";
+    }
+    ++batches;
+  }
+  PrintWorst("batches (every item)", batches);
 }
 
 // The loader's declared tensor table against the reference's full-size openvla-7b manifest
 // (built on the meta device): every name and shape, nothing missing, nothing extra.
 TEST(ManifestTest, TensorTableMatchesTheFullSizeManifest) {
-  const fs::path manifest = kData / "openvla7b_manifest.json";
-  if (!fs::exists(manifest)) GTEST_SKIP() << "manifest absent at " << manifest;
+  const fs::path manifest = GoldenData() / "openvla7b_manifest.json";
+  ASSERT_TRUE(fs::exists(manifest)) << "manifest absent at " << manifest;
   std::ifstream in(manifest);
   nlohmann::json j = nlohmann::json::parse(in);
   const std::string config = R"({"model_type": "openvla",
@@ -232,8 +520,17 @@ TEST(ManifestTest, TensorTableMatchesTheFullSizeManifest) {
   for (const auto& s : checkpoint::RequiredTensors(*cfg)) required[s.name] = s.shape;
   for (const auto& s : checkpoint::UnusedTensors(*cfg)) unused[s.name] = s.shape;
   std::map<std::string, std::vector<int64_t>> listed;
-  for (const auto& t : j["tensors"]) listed[t["name"].get<std::string>()] = t["shape"].get<std::vector<int64_t>>();
-  int extra = 0, missing = 0, misshaped = 0;
+  int64_t params = 0;
+  for (const auto& t : j["tensors"]) {
+    const auto shape = t["shape"].get<std::vector<int64_t>>();
+    listed[t["name"].get<std::string>()] = shape;
+    int64_t n = 1;
+    for (int64_t s : shape) n *= s;
+    params += n;
+    EXPECT_EQ(t["dtype"], "BF16") << t["name"];
+  }
+  EXPECT_EQ(listed.size(), j["tensors"].size()) << "duplicate names in the manifest";
+  int extra = 0, missing = 0, misshaped = 0, unlisted_unused = 0;
   for (const auto& [name, shape] : listed) {
     auto r = required.find(name);
     auto u = unused.find(name);
@@ -251,8 +548,19 @@ TEST(ManifestTest, TensorTableMatchesTheFullSizeManifest) {
       ++missing;
     }
   }
-  std::printf("manifest: %zu tensors; table: %zu required + %zu unused; extra %d, missing %d, misshaped %d\n",
-              listed.size(), required.size(), unused.size(), extra, missing, misshaped);
+  for (const auto& [name, shape] : unused) {
+    if (!listed.count(name)) {
+      ADD_FAILURE() << "the loader's unused-tensor table names a tensor openvla-7b lacks: " << name;
+      ++unlisted_unused;
+    }
+  }
+  EXPECT_EQ(params, 7541237184LL) << "spec §7.1 parameter count";
+  EXPECT_EQ(j["total_parameters"].get<int64_t>(), params);
+  std::printf(
+      "manifest: %zu tensors, %lld parameters; table: %zu required + %zu unused; extra %d, "
+      "missing %d, misshaped %d, unused not in the manifest %d\n",
+      listed.size(), static_cast<long long>(params), required.size(), unused.size(), extra, missing,
+      misshaped, unlisted_unused);
 }
 
 }  // namespace

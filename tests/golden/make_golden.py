@@ -13,9 +13,14 @@ on the META device (no weights are materialised).
 None of the project's own code is used.  Spec references (§x.y) point to
 shared/docs/openvla-spec.md.
 
-Usage (CPU is enough, ~1 minute):
-    python3 tests/golden/make_golden.py --out tests/golden/data/v1 \
+Usage (CPU is enough, ~30 s; the pinned environment is made by
+tests/golden/install-reference.sh):
+    "$VENV/bin/python" tests/golden/make_golden.py --out tests/golden/data/v2 \
         --manifest tests/golden/data/openvla7b_manifest.json
+
+The output is a deterministic function of the seed and the library versions:
+the CPU numerics are pinned to one thread and (on x86-64) to the AVX2 kernels of
+OpenBLAS, ATen and oneDNN, below, before numpy or torch is loaded.
 
 Only numpy/json/gzip/... are imported at module level so that the pure helpers
 (safetensors writer, bf16 rounding, images, action decoding) can be unit-tested
@@ -38,9 +43,35 @@ import time
 import zlib
 from collections import OrderedDict
 
-import numpy as np
 
-GOLDEN_FORMAT_VERSION = "1"
+def _pin_cpu_numerics():
+    """Environment that makes the float32 reference bit-reproducible on any
+    x86-64 machine with AVX2: one thread (the reduction order of a threaded
+    GEMM depends on the thread count) and fixed kernel choices (OpenBLAS,
+    ATen and oneDNN otherwise pick AVX-512 kernels where the CPU has them).
+    Returns what was set; applied before numpy/torch load their libraries."""
+    import platform
+    pinned = OrderedDict((k, "1") for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                              "MKL_NUM_THREADS"))
+    avx2 = False
+    if platform.machine() in ("x86_64", "AMD64"):
+        try:
+            with open("/proc/cpuinfo") as f:
+                avx2 = " avx2" in f.read()
+        except OSError:
+            pass
+    if avx2:
+        pinned.update([("OPENBLAS_CORETYPE", "Haswell"), ("ATEN_CPU_CAPABILITY", "avx2"),
+                       ("ONEDNN_MAX_CPU_ISA", "AVX2"), ("DNNL_MAX_CPU_ISA", "AVX2")])
+    os.environ.update(pinned)
+    return pinned
+
+
+PINNED_ENV = _pin_cpu_numerics()
+
+import numpy as np  # noqa: E402  (after the environment above)
+
+GOLDEN_FORMAT_VERSION = "2"
 
 # ----------------------------------------------------------------------------
 # Fixed dimensions of the tiny model (chosen by the issue; do not change
@@ -86,16 +117,24 @@ EXPECTED_7B_PARAMS = 7_541_237_184  # §7.1
 PROMPT_TEMPLATE = "In: What action should the robot take to {instruction}?\nOut:"
 
 # Llama-2 token ids of spec §5 (recorded with transformers 4.40.1, BOS first,
-# trailing 29871 included).  No tokenizer is needed to produce the goldens.
+# trailing 29871 included).  The golden ids come from the reference tokenizer
+# (below); these recorded vectors are asserted against it.
 IDS_BOWL = [1, 512, 29901, 1724, 3158, 881, 278, 19964, 2125, 304, 5839, 701, 278,
             4628, 12580, 29880, 1546, 278, 15284, 322, 278, 364, 420, 9089, 322,
             2058, 372, 373, 278, 15284, 29973, 13, 3744, 29901, 29871]
 IDS_SOUP = [1, 512, 29901, 1724, 3158, 881, 278, 19964, 2125, 304, 1925, 1716, 278,
             22968, 22300, 322, 278, 6454, 1219, 12507, 346, 297, 278, 25972, 29973,
             13, 3744, 29901, 29871]
-# Spliced from IDS_BOWL: "...take to" + "pick up the black bowl" + "?\nOut:" + 29871.
-# The tokenisation of "bowl?" is inferred (not recorded with a real tokenizer).
+# Spliced from IDS_BOWL: "...take to" + "pick up the black bowl" + "?\nOut:" + 29871
+# (the reference tokenizer confirms it).
 IDS_BOWL_SHORT = IDS_BOWL[:16] + IDS_BOWL[-5:]
+
+# The reference tokenizer: transformers' LlamaTokenizerFast (as OpenVLA's
+# processor) on Llama-2's tokenizer.json, vendored in the repository with its
+# provenance (tests/data/llama2/PROVENANCE.md).  Data, not project code.
+DEFAULT_TOKENIZER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "data",
+                                 "llama2", "tokenizer.json.gz")
+PAD_TOKEN = "<PAD>"  # added token 32000 of openvla-7b's tokenizer (§5)
 
 # Synthetic dataset statistics (§7.3 format).  "bridge_orig" has the EEF_POS
 # mask (gripper not normalised); "fractal20220817_data" is deliberately all-true
@@ -133,23 +172,36 @@ NORM_STATS = OrderedDict([
         n_tr=3786400, n_traj=87212)),
 ])
 
-# Golden cases.  image = (width, height, style).  case 2 is NOT 224x224 and
-# therefore exercises the PIL bicubic resize (§1.1 step 2).
+# Golden cases.  image = (width, height, style).  Case 2 is NOT 224x224 and
+# therefore exercises the PIL bicubic resize (§1.1 step 2).  The ids of every
+# case come from the reference tokenizer on the prompt of the lower-cased
+# instruction (§5: the harness lower-cases, Python's str.lower); spec_ids, where
+# given, must equal them.  Case 4 exercises the tokenizer: capitals (lower-cased
+# by the prompt), punctuation, digits (split one by one in Llama-2), and the
+# non-ASCII "°" and "ë" (already lower case: the engine lower-cases ASCII only).
 CASES = [
     dict(instruction="pick up the black bowl between the plate and the ramekin and place it on the plate",
-         ids=IDS_BOWL, ids_source="spec §5 test vector 1 (Llama-2 tokenizer, transformers 4.40.1)",
+         spec_ids=IDS_BOWL, spec_source="spec §5 test vector 1 (Llama-2 tokenizer, transformers 4.40.1)",
          unnorm_key="bridge_orig", image=(224, 224, 0)),
     dict(instruction="put both the alphabet soup and the tomato sauce in the basket",
-         ids=IDS_SOUP, ids_source="spec §5 test vector 2 (OFT C++ test)",
+         spec_ids=IDS_SOUP, spec_source="spec §5 test vector 2 (OFT C++ test)",
          unnorm_key="fractal20220817_data", image=(224, 224, 1)),
     dict(instruction="pick up the black bowl between the plate and the ramekin and place it on the plate",
-         ids=IDS_BOWL, ids_source="spec §5 test vector 1 (Llama-2 tokenizer, transformers 4.40.1)",
+         spec_ids=IDS_BOWL, spec_source="spec §5 test vector 1 (Llama-2 tokenizer, transformers 4.40.1)",
          unnorm_key="fractal20220817_data", image=(256, 192, 2)),
     dict(instruction="pick up the black bowl",
-         ids=IDS_BOWL_SHORT,
-         ids_source="spliced from spec §5 vector 1 (ids[:16] + ids[-5:]); tokenisation inferred, not recorded",
+         spec_ids=IDS_BOWL_SHORT, spec_source="spliced from spec §5 vector 1 (ids[:16] + ids[-5:])",
          unnorm_key="bridge_orig", image=(224, 224, 3)),
+    dict(instruction="Rotate the RED knob 90\u00b0 to the left, then put 2 cups on Zo\u00eb's tray!",
+         unnorm_key="bridge_orig", image=(224, 224, 4)),
 ]
+
+# Batched cases: these single cases go through ONE batched forward (both
+# towers, the projector, one prefill of both prompts, batched decode steps) and
+# each item must equal its single-case files (the reference checks that itself;
+# the C++ test checks the engine's batch against the single-case files).
+# Case 4 and case 2 differ in image (and its size), prompt length and unnorm key.
+BATCHES = [[4, 2]]
 
 TOPK = 16  # top-k logits stored per generated step
 
@@ -252,10 +304,10 @@ def st_array(dtype: str, shape, raw: bytes) -> np.ndarray:
     return np.frombuffer(raw, dtype=_ST_DTYPES[dtype][0]).reshape(shape)
 
 
-def write_gzip(path: str, data: bytes) -> None:
-    """Deterministic gzip (no file name, mtime 0, level 9)."""
+def write_gzip(path: str, data: bytes, level: int = 9) -> None:
+    """Deterministic gzip (no file name, mtime 0, level 9 unless told)."""
     with open(path, "wb") as f:
-        with gzip.GzipFile(filename="", mode="wb", fileobj=f, compresslevel=9, mtime=0) as gz:
+        with gzip.GzipFile(filename="", mode="wb", fileobj=f, compresslevel=level, mtime=0) as gz:
             gz.write(data)
 
 
@@ -287,6 +339,11 @@ def make_image(width: int, height: int, style: int, seed: int) -> np.ndarray:
         img[..., 0] = 128 + 100 * np.cos(6.0 * math.pi * xx)
         img[..., 1] = 50 + 180 * yy
         img[..., 2] = 128 + 90 * np.sin(4.0 * math.pi * yy + 2.0 * xx)
+    elif style == 4:
+        ring = np.hypot(xx - 0.4, yy - 0.6)
+        img[..., 0] = 120 + 100 * np.cos(9.0 * math.pi * ring)
+        img[..., 1] = 40 + 150 * (1.0 - yy)
+        img[..., 2] = 60 + 140 * ((np.floor(xx * 5) % 2) * 0.5 + 0.5 * xx)
     else:
         checker = ((np.floor(xx * 7) + np.floor(yy * 7)) % 2)
         img[..., 0] = 70 + 120 * checker + 40 * yy
@@ -353,6 +410,21 @@ def _stable_seed(seed: int, name: str):
     return [seed, zlib.crc32(name.encode("utf-8"))]
 
 
+def round_significand(x: np.ndarray, bits: int) -> np.ndarray:
+    """Round float values to `bits` significant bits (leading one included,
+    ties to even), returned as float32; exact in bf16 for bits <= 8."""
+    m, e = np.frexp(np.asarray(x, dtype=np.float64))        # x = m * 2**e, 0.5 <= |m| < 1
+    return np.ldexp(np.round(m * 2.0 ** bits) / 2.0 ** bits, e).astype(np.float32)
+
+
+# Significant bits of the random weights (embed_tokens / lm_head aside): bf16
+# holds 8; 3 (values +-{1, 1.25, 1.5, 1.75} * 2^e) still make a wrong tensor,
+# transpose, bias or scale plainly visible, and the gzipped checkpoint shrinks
+# by 40% (the golden data must stay within 5 MB in the repository).  The
+# engine computes with them exactly as with any other bf16 values.
+WEIGHT_SIGNIFICANT_BITS = 3
+
+
 def random_param(name: str, shape, seed: int) -> np.ndarray:
     """Re-randomisation rule of §11.4 keyed on the *openvla* tensor name.
     Returns float32 values that are exactly bf16-representable."""
@@ -362,11 +434,12 @@ def random_param(name: str, shape, seed: int) -> np.ndarray:
     mod = name.rsplit(".", 2)[-2] if name.count(".") >= 2 else ""
 
     if name.endswith("embed_tokens.weight") or name.endswith("lm_head.weight"):
-        # 16-level set: c * (2q - 15) / 8, q ~ Binomial(15, 1/2) (low entropy so
-        # gzip compresses; every value is exact in bf16 since c is a power of 2).
-        c = 2.0 if "embed_tokens" in name else 0.25   # std ≈ 0.97 / 0.121
-        q = rng.binomial(15, 0.5, size=shape)
-        v = c * (2.0 * q - 15.0) / 8.0
+        # Random signs: +-c (c = 1 for embed_tokens, 1/8 for lm_head).  Two
+        # levels compress to ~1.4 bits a value (the two [32064, 64] matrices
+        # are most of the checkpoint); rows still differ from each other with
+        # overwhelming probability, so a wrong row or a tied head is visible.
+        c = 1.0 if "embed_tokens" in name else 0.125
+        v = c * (2.0 * rng.integers(0, 2, size=shape) - 1.0)
         if name.endswith("lm_head.weight"):
             # Make the 256 action-token rows (ids 31744..31999) 1.5x larger so that
             # greedy decoding lands in the action range part of the time and the
@@ -391,7 +464,9 @@ def random_param(name: str, shape, seed: int) -> np.ndarray:
         v = rng.standard_normal(shape) / math.sqrt(shape[1])
     else:
         raise ValueError(f"random_param: no rule for tensor {name} {shape}")
-    return round_to_bf16(v.astype(np.float32))
+    out = round_significand(v, WEIGHT_SIGNIFICANT_BITS)
+    assert np.array_equal(round_to_bf16(out), out)
+    return out
 
 
 # ============================================================================
@@ -408,7 +483,7 @@ def _import_stack():
 def _versions():
     import platform
     v = OrderedDict(python=platform.python_version(), numpy=np.__version__)
-    for mod in ("torch", "timm", "transformers", "safetensors", "PIL"):
+    for mod in ("torch", "timm", "transformers", "tokenizers", "safetensors", "accelerate", "PIL"):
         try:
             m = __import__(mod)
             v[mod] = getattr(m, "__version__", "?")
@@ -712,7 +787,16 @@ def preprocess(torch, img_u8: np.ndarray):
     ss = torch.tensor(SIGLIP_STD, dtype=torch.float32)[:, None, None]
     pv = torch.cat([(x - dm) / ds, (x - sm) / ss], dim=0)
     assert pv.shape == (6, IMG, IMG) and pv.dtype == torch.float32
-    return pv, resize_note
+    # pixel_values is an elementwise function of the resized uint8 image: the
+    # same ops on the 256 byte values give a [6, 256] table from which
+    # pixel_values is rebuilt bit-exactly (stored instead of [6, 224, 224]).
+    v = torch.arange(256, dtype=torch.uint8).to(torch.float32).div(255.0)
+    lut = torch.stack([(v - dm[c, 0, 0]) / ds[c, 0, 0] for c in range(3)] +
+                      [(v - sm[c, 0, 0]) / ss[c, 0, 0] for c in range(3)])
+    rebuilt = torch.stack([lut[c][torch.from_numpy(arr[..., c % 3].astype(np.int64))]
+                           for c in range(6)])
+    assert torch.equal(rebuilt, pv), "pixel_values must be rebuilt bit-exactly from the table"
+    return pv, resize_note, arr, lut
 
 
 # ------------------------------------------------------------- building ----
@@ -857,7 +941,8 @@ def write_checkpoint(M, out_dir):
         print("  safetensors.torch.load_file read-back: OK")
     except ImportError:
         print("  [warn] safetensors not installed: library read-back skipped")
-    write_gzip(st_path + ".gz", raw)
+    # level 8: 2% larger than level 9, which spends ~50 s on the two-level matrices
+    write_gzip(st_path + ".gz", raw, level=8)
     os.remove(st_path)
     return [n for n, _ in tensors], [list(a.shape) for _, a in tensors], total
 
@@ -910,6 +995,57 @@ def make_config_json(M):
     return cfg
 
 
+# ------------------------------------------------------------ tokenizer ----
+
+def load_reference_tokenizer(transformers, path):
+    """transformers' LlamaTokenizerFast on Llama-2's tokenizer.json (gzipped
+    allowed), with add_bos_token and the <PAD> = 32000 addition (§5)."""
+    import tempfile
+    with open(path, "rb") as f:
+        raw = f.read()
+    if path.endswith(".gz"):
+        raw = gzip.decompress(raw)
+    cls = getattr(transformers, "LlamaTokenizerFast", None) or transformers.LlamaTokenizer
+    with tempfile.TemporaryDirectory() as d:
+        fn = os.path.join(d, "tokenizer.json")
+        with open(fn, "wb") as f:
+            f.write(raw)
+        kw = dict(tokenizer_file=fn, bos_token="<s>", eos_token="</s>", unk_token="<unk>",
+                  add_bos_token=True, add_eos_token=False)
+        try:
+            tok = cls(legacy=True, **kw)        # 4.x: legacy=None only adds a warning
+        except TypeError:
+            tok = cls(**kw)
+    tok.add_special_tokens({"pad_token": PAD_TOKEN})
+    assert len(tok) == 32001 and tok.convert_tokens_to_ids(PAD_TOKEN) == 32000, len(tok)
+    assert tok.convert_tokens_to_ids("\u2581") == TOKEN_29871
+    return tok, f"{cls.__name__}({os.path.basename(path)}) of transformers {transformers.__version__}"
+
+
+def prompt_ids(tok, instruction: str):
+    """OpenVLA's prompt ids: the harness lower-cases the instruction (Python
+    str.lower), the processor tokenises with BOS, predict_action appends 29871
+    unless it is last (§5)."""
+    prompt = PROMPT_TEMPLATE.format(instruction=instruction.lower())
+    ids = list(tok(prompt)["input_ids"])
+    assert ids[0] == LLM["bos_token_id"], ids[:3]
+    if ids[-1] != TOKEN_29871:
+        ids.append(TOKEN_29871)
+    return prompt, ids
+
+
+def check_tokenizer(tok, path):
+    """The reference tokenizer against the JavaScript BPE encodings vendored
+    next to tokenizer.json (a second, independent implementation)."""
+    ref = os.path.join(os.path.dirname(path), "reference_encodings.json")
+    with open(ref, encoding="utf-8") as f:
+        refs = json.load(f)
+    bad = [r["text"] for r in refs if tok(r["text"], add_special_tokens=False)["input_ids"] != r["ids"]]
+    print(f"  tokenizer == llama-tokenizer-js on {len(refs) - len(bad)}/{len(refs)} reference texts")
+    if bad:
+        raise AssertionError(f"reference tokenizer differs from llama-tokenizer-js on {bad[:3]}")
+
+
 # ------------------------------------------------------------ the cases ----
 
 def run_case(M, idx, case, seed, versions):
@@ -921,10 +1057,12 @@ def run_case(M, idx, case, seed, versions):
     ids = list(case["ids"])
     assert ids[0] == 1 and ids[-1] == TOKEN_29871
     print(f"== case {idx}: {W}x{H} style {style}, {len(ids)} ids, unnorm_key={case['unnorm_key']} ==")
+    print(f"  prompt {case['prompt']!r}")
+    print(f"  ids {ids}")
 
     img = make_image(W, H, style, seed)
     assert img.shape == (H, W, 3) and img.dtype == np.uint8
-    pv, resize_note = preprocess(torch, img)
+    pv, resize_note, resized, lut = preprocess(torch, img)
     x = pv.unsqueeze(0)
 
     with torch.inference_mode():
@@ -1024,18 +1162,28 @@ def run_case(M, idx, case, seed, versions):
     def f32(t):
         return t.detach().to(torch.float32).cpu().numpy()
 
-    tensors = [
-        ("input_image", "U8", img),
-        ("pixel_values", "F32", f32(pv)),
+    # Stored without duplicates (the C++ test rebuilds what is left out):
+    # pixel_values from pixel_lut and the resized image (= input_image when the
+    # input is 224x224), fused = concat(dino, siglip), inputs_embeds from its
+    # text rows (BOS and ids[1:]) and the projector rows, hidden_states.0 =
+    # inputs_embeds, and of hidden_states.L (final norm of every position) the
+    # last row, the only one that feeds the logits.
+    tensors = [("input_image", "U8", img)]
+    if resized.shape != img.shape or not np.array_equal(resized, img):
+        tensors.append(("resized_image", "U8", resized))
+    tensors += [
+        ("pixel_lut", "F32", f32(lut)),
         ("dino", "F32", f32(f_d[0])),
         ("siglip", "F32", f32(f_s[0])),
-        ("fused", "F32", f32(fused[0])),
         ("projector", "F32", f32(P[0])),
-        ("inputs_embeds", "F32", f32(embeds[0])),
+        ("inputs_embeds.text", "F32", f32(torch.cat([embeds[0, :1], embeds[0, 1 + NUM_PATCHES:]]))),
     ]
-    for i, h_ in enumerate(hidden):
+    assert torch.equal(hidden[0], embeds) and torch.equal(fused, torch.cat([f_d, f_s], dim=-1))
+    assert torch.equal(embeds[0, 1:1 + NUM_PATCHES], P[0])
+    for i, h_ in enumerate(hidden[1:L], start=1):
         tensors.append((f"hidden_states.{i}", "F32", f32(h_[0])))
     tensors += [
+        (f"hidden_states.{L}.last", "F32", f32(hidden[L][0, -1])),
         ("prefill_logits", "F32", f32(logits[0, -1])),
         ("decode_logits_topk", "F32", f32(top.values)),
         ("decode_logits_topk_ids", "I64", top.indices.cpu().numpy().astype(np.int64)),
@@ -1048,7 +1196,7 @@ def run_case(M, idx, case, seed, versions):
         ("golden_format_version", GOLDEN_FORMAT_VERSION),
         ("case", str(idx)),
         ("instruction", case["instruction"]),
-        ("prompt", PROMPT_TEMPLATE.format(instruction=case["instruction"])),
+        ("prompt", case["prompt"]),
         ("unnorm_key", case["unnorm_key"]),
         ("input_ids", json.dumps(ids)),
         ("input_ids_source", case["ids_source"]),
@@ -1060,38 +1208,108 @@ def run_case(M, idx, case, seed, versions):
         ("decode", "greedy argmax over 32064 (lowest id on ties); step k>=1 feeds E[tokens[k-1]] "
                    "at position N-1+k with the KV cache; 1 prefill + 6 decode steps"),
         ("hidden_states_convention",
-         "hidden_states.0 = inputs_embeds; hidden_states.i (1<=i<L) = output of decoder layer i-1; "
-         f"hidden_states.L (L={L}) = model.norm(output of layer L-1), i.e. the FINAL NORM IS APPLIED "
-         "(HF output_hidden_states convention; the raw output of layer L-1 is not stored)"),
+         "hidden_states.0 = inputs_embeds (not stored again); hidden_states.i (1<=i<L) = output of "
+         f"decoder layer i-1; hidden_states.L (L={L}) = model.norm(output of layer L-1), i.e. the "
+         "FINAL NORM IS APPLIED (HF output_hidden_states convention); only its last row is stored, "
+         f"as hidden_states.{L}.last (the raw output of layer L-1 is not stored)"),
+        ("pixel_values", "pixel_values[c, y, x] = pixel_lut[c, image[y, x, c % 3]] with image = "
+                         "resized_image if present, else input_image (224x224: the resize is the "
+                         "identity); [6, 224, 224], DINO-normalised channels 0-2, SigLIP 3-5"),
+        ("fused", "concat(dino, siglip) along the feature axis (not stored)"),
+        ("inputs_embeds", "rows [inputs_embeds.text[0], projector[0..255], inputs_embeds.text[1:]] "
+                          "(stored as inputs_embeds.text: E[BOS] and E[ids[1:]])"),
         ("hf_output_hidden_states_check", hf_conv),
         ("decode_logits_topk", f"row k = top-{TOPK} logits of generated step k (row 0 = prefill last "
                                "position), descending; ids in decode_logits_topk_ids"),
         ("logit_gaps", "top1 - top2 logit per generated step"),
         ("precision", "float32 reference on CPU; weights are bf16 values upcast; pixel_values not "
                       "rounded to bf16"),
+        ("cpu_numerics", json.dumps(PINNED_ENV)),
         ("attn_implementation", str(getattr(llm.config, "_attn_implementation", "?"))),
         ("versions", json.dumps(versions)),
     ])
     for k, v in versions.items():
         meta[f"version_{k}"] = str(v)
     # shape asserts of the issue
-    shapes = {"pixel_values": [6, IMG, IMG], "dino": [NUM_PATCHES, DINO["embed_dim"]],
-              "siglip": [NUM_PATCHES, SIGLIP["embed_dim"]], "fused": [NUM_PATCHES, FUSED],
-              "projector": [NUM_PATCHES, d], "inputs_embeds": [N, d],
+    shapes = {"pixel_lut": [6, 256], "resized_image": [IMG, IMG, 3],
+              "dino": [NUM_PATCHES, DINO["embed_dim"]],
+              "siglip": [NUM_PATCHES, SIGLIP["embed_dim"]], f"hidden_states.{L}.last": [d],
+              "projector": [NUM_PATCHES, d], "inputs_embeds.text": [N - NUM_PATCHES, d],
               "prefill_logits": [LLM["vocab_size"]], "tokens": [7], "logit_gaps": [7],
               "action_norm": [7], "action": [7]}
     for n, _dt, a in tensors:
         if n in shapes:
             assert list(a.shape) == shapes[n], (n, a.shape)
-        if n.startswith("hidden_states."):
+        if n.startswith("hidden_states.") and not n.endswith(".last"):
             assert list(a.shape) == [N, d], (n, a.shape)
     summary = OrderedDict([
         ("file", f"case{idx}.safetensors.gz"), ("instruction", case["instruction"]),
+        ("prompt", case["prompt"]), ("input_ids_source", case["ids_source"]),
         ("unnorm_key", case["unnorm_key"]), ("image_size_wh", [W, H]), ("input_ids", ids),
         ("seq_len", N), ("tokens", tokens), ("logit_gaps", [float(g) for g in gaps]),
         ("action", [float(a) for a in action]),
     ])
-    return tensors, meta, summary
+    extras = dict(pv=pv, P=P, embeds=embeds, ids=ids, tokens=tokens, step_logits=step_logits)
+    return tensors, meta, summary, extras
+
+
+# ---------------------------------------------------------- batched cases --
+
+def check_batch(M, case_ids, extras):
+    """One batched forward of several single cases: towers and projector on a
+    [B, 6, 224, 224] batch, one right-padded LLM prefill with an attention mask,
+    and batched KV-cached decode steps (per-item positions).  Every item must
+    equal its single-case run (rtol 1e-5: only the summation order differs)
+    and generate the same tokens."""
+    torch = M["torch"]
+    dino, sigl, proj, llm = M["dino"], M["sigl"], M["proj"], M["llm"]
+    B = len(case_ids)
+    ex = [extras[i] for i in case_ids]
+    print(f"== batch of cases {case_ids} ==")
+    with torch.inference_mode():
+        x = torch.stack([e["pv"] for e in ex])
+        kd, ks = DINO["taken_block"], SIGLIP["taken_block"]
+        f_d = dino.get_intermediate_layers(x[:, :3], n=[kd], reshape=False, return_prefix_tokens=False,
+                                           norm=False)[0]
+        f_s = sigl.get_intermediate_layers(x[:, 3:], n=[ks], reshape=False, return_prefix_tokens=False,
+                                           norm=False)[0]
+        P = proj(torch.cat([f_d, f_s], dim=-1))
+        for j, e in enumerate(ex):
+            assert_close(f"batch item {j} (case {case_ids[j]}): projector == single", P[j], e["P"][0], 1e-5)
+        Ns = [e["embeds"].shape[1] for e in ex]
+        Nmax, d = max(Ns), LLM["hidden_size"]
+        emb = torch.zeros(B, Nmax, d)
+        mask = torch.zeros(B, Nmax, dtype=torch.long)
+        E = llm.get_input_embeddings().weight
+        for j, e in enumerate(ex):
+            emb[j, :Ns[j]] = e["embeds"][0]
+            emb[j, 1:1 + NUM_PATCHES] = P[j]          # the batched projector output
+            mask[j, :Ns[j]] = 1
+        pos = torch.clamp(torch.cumsum(mask, dim=1) - 1, min=0)
+        out = llm(inputs_embeds=emb, attention_mask=mask, position_ids=pos, use_cache=True,
+                  return_dict=True)
+        pkv = out.past_key_values
+        toks = [[greedy_id(out.logits[j, Ns[j] - 1])] for j in range(B)]
+        for j, e in enumerate(ex):
+            assert_close(f"batch item {j}: prefill logits == single", out.logits[j, Ns[j] - 1],
+                         e["step_logits"][0], 1e-5)
+        for k in range(1, ACTION_DIM):
+            e_in = E[torch.tensor([t[-1] for t in toks])][:, None]     # [B,1,d]
+            mask = torch.cat([mask, torch.ones(B, 1, dtype=torch.long)], dim=1)
+            p_ids = torch.tensor([[Ns[j] - 1 + k] for j in range(B)])
+            o = llm(inputs_embeds=e_in, attention_mask=mask, position_ids=p_ids, past_key_values=pkv,
+                    use_cache=True, return_dict=True)
+            pkv = o.past_key_values
+            for j, e in enumerate(ex):
+                assert_close(f"batch item {j}: step {k} logits == single", o.logits[j, -1],
+                             e["step_logits"][k], 1e-5)
+                toks[j].append(greedy_id(o.logits[j, -1]))
+        for j, e in enumerate(ex):
+            assert toks[j] == e["tokens"], (case_ids[j], toks[j], e["tokens"])
+    print(f"  batched tokens == single-case tokens: {toks}")
+    return OrderedDict([("cases", list(case_ids)), ("tokens", toks),
+                        ("reference_check", "batched towers/projector/prefill/decode == single cases "
+                                            "(rtol 1e-5), identical tokens")])
 
 
 # -------------------------------------------------------- full manifest ----
@@ -1102,7 +1320,13 @@ def build_manifest(args, tiny_names=None):
     meta_dev = torch.device("meta")
     entries = []
     counts = OrderedDict()
-    with meta_dev:
+    if hasattr(meta_dev, "__enter__"):          # torch >= 2.0
+        meta_ctx = meta_dev
+    else:                                       # torch 1.x: accelerate moves each new tensor to meta
+        from accelerate import init_empty_weights
+        meta_ctx = init_empty_weights(include_buffers=True)
+        print("  torch < 2.0: building on the meta device through accelerate.init_empty_weights")
+    with meta_ctx:
         dino, how_d = build_tower(timm, torch, "dino", tiny=False)
         sigl, how_s = build_tower(timm, torch, "siglip", tiny=False)
         Projector = make_projector_class(torch)
@@ -1172,8 +1396,11 @@ def build_manifest(args, tiny_names=None):
     ])
     os.makedirs(os.path.dirname(os.path.abspath(args.manifest)), exist_ok=True)
     with open(args.manifest, "w") as f:
-        json.dump(doc, f, indent=1)
-        f.write("\n")
+        # one tensor a line: small and diffable
+        head = json.dumps(OrderedDict((k, v) for k, v in doc.items() if k != "tensors"), indent=1)
+        f.write('{\n "tensors": [\n')
+        f.write(",\n".join("  " + json.dumps(e) for e in entries))
+        f.write("\n ],\n" + head[2:] + "\n")
     print(f"  wrote {args.manifest} ({len(entries)} tensors)")
     return match
 
@@ -1185,7 +1412,10 @@ def main(argv=None):
     ap.add_argument("--out", help="output directory for the tiny checkpoint + golden cases")
     ap.add_argument("--manifest", help="write the full-size openvla-7b tensor manifest JSON here")
     ap.add_argument("--seed", type=int, default=20240613)
-    ap.add_argument("--threads", type=int, default=min(8, os.cpu_count() or 1))
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1: the output depends on the thread count)")
+    ap.add_argument("--tokenizer", default=DEFAULT_TOKENIZER,
+                    help="Llama-2 tokenizer.json(.gz) giving the cases' ids (default: the vendored one)")
     args = ap.parse_args(argv)
     if not args.out and not args.manifest:
         ap.error("nothing to do: give --out and/or --manifest")
@@ -1195,6 +1425,7 @@ def main(argv=None):
     print("== versions ==")
     for k, v in versions.items():
         print(f"  {k:<13s} {v}")
+    print(f"  cpu numerics  {dict(PINNED_ENV)}, torch threads {args.threads}")
     torch, _, _ = _import_stack()
     torch.set_num_threads(max(1, args.threads))
     torch.set_grad_enabled(False)
@@ -1208,9 +1439,21 @@ def main(argv=None):
         with open(os.path.join(args.out, "config.json"), "w") as f:
             json.dump(cfg, f, indent=2)
             f.write("\n")
+        print("== reference tokenizer ==")
+        tok, tok_source = load_reference_tokenizer(M["transformers"], args.tokenizer)
+        print(f"  {tok_source}")
+        check_tokenizer(tok, args.tokenizer)
         summaries = []
+        extras = []
         for i, case in enumerate(CASES):
-            tensors, meta, summary = run_case(M, i, case, args.seed, versions)
+            case = dict(case)
+            case["prompt"], case["ids"] = prompt_ids(tok, case["instruction"])
+            case["ids_source"] = tok_source
+            if "spec_ids" in case:
+                assert case["ids"] == case["spec_ids"], (i, case["ids"], case["spec_ids"])
+                case["ids_source"] += f"; equal to {case['spec_source']}"
+            tensors, meta, summary, extra = run_case(M, i, case, args.seed, versions)
+            extras.append(extra)
             raw = safetensors_bytes(tensors, meta)
             _, parsed = parse_safetensors(raw)                 # read-back self-check
             for n, dt, a in tensors:
@@ -1218,9 +1461,11 @@ def main(argv=None):
                 assert got.shape == tuple(a.shape) and np.array_equal(got, np.asarray(a)), n
             write_gzip(os.path.join(args.out, f"case{i}.safetensors.gz"), raw)
             summaries.append(summary)
+        batches = [check_batch(M, b, extras) for b in BATCHES]
         with open(os.path.join(args.out, "cases.json"), "w") as f:
             json.dump(OrderedDict([("golden_format_version", GOLDEN_FORMAT_VERSION),
-                                   ("versions", versions), ("cases", summaries)]), f, indent=1)
+                                   ("versions", versions), ("cpu_numerics", PINNED_ENV),
+                                   ("cases", summaries), ("batches", batches)]), f, indent=1)
             f.write("\n")
         # MANIFEST.txt
         files = sorted(fn for fn in os.listdir(args.out)

@@ -136,10 +136,17 @@ class Misc(unittest.TestCase):
 
     def test_random_params(self):
         v = mg.random_param("language_model.lm_head.weight", (32064, 64), 1)
-        self.assertLessEqual(len(np.unique(v[:31744])), 16)
+        self.assertEqual(sorted(np.unique(v[:31744]).tolist()), [-0.125, 0.125])
+        self.assertEqual(sorted(np.unique(v[31744:32000]).tolist()), [-0.1875, 0.1875])
+        self.assertEqual(len({r.tobytes() for r in v}), 32064)       # no two rows alike
         np.testing.assert_array_equal(mg.round_to_bf16(v), v)
         e = mg.random_param("language_model.model.embed_tokens.weight", (32064, 64), 1)
-        self.assertLessEqual(len(np.unique(e)), 16)
+        self.assertEqual(sorted(np.unique(e).tolist()), [-1.0, 1.0])
+        self.assertEqual(len({r.tobytes() for r in e}), 32064)
+        q = mg.random_param("language_model.model.layers.0.self_attn.q_proj.weight", (64, 64), 1)
+        np.testing.assert_array_equal(mg.round_significand(q, mg.WEIGHT_SIGNIFICANT_BITS), q)
+        np.testing.assert_array_equal(mg.round_to_bf16(q), q)
+        self.assertGreater(len(np.unique(q)), 40)
         for n, shp in [("vision_backbone.featurizer.blocks.0.ls1.scale_factor", (64,)),
                        ("vision_backbone.featurizer.blocks.0.norm1.weight", (64,)),
                        ("language_model.model.layers.0.input_layernorm.weight", (64,))]:
@@ -151,6 +158,17 @@ class Misc(unittest.TestCase):
         self.assertTrue(np.all(b != 0) or np.mean(b != 0) > 0.99)
         with self.assertRaises(ValueError):
             mg.random_param("something.unknown", (3,), 1)
+
+    def test_round_significand(self):
+        x = np.array([1.0, 1.1, 1.2, 1.3, -1.4, 3.0, 0.0, 1e-3, 1.875, 1.9375], np.float32)
+        got = mg.round_significand(x, 3)
+        self.assertEqual(got[:6].tolist(), [1.0, 1.0, 1.25, 1.25, -1.5, 3.0])
+        self.assertEqual(got[6], 0.0)
+        self.assertEqual(got[8], 2.0)            # 1.875 = 1.111b: ties to even -> 10.0b
+        self.assertEqual(got[9], 2.0)
+        np.testing.assert_array_equal(mg.round_to_bf16(got), got)
+        m, _ = np.frexp(got[got != 0])
+        np.testing.assert_array_equal(m * 8, np.round(m * 8))  # at most 3 significant bits
 
     def test_config_keys(self):
         vis = [mg.DINO, mg.SIGLIP]

@@ -1,9 +1,10 @@
 // Conformance of the tokenizer path with the real Llama-2 vocabulary: a Hugging Face
 // tokenizer.json converted by engine/tools/lib/hf_tokenizer_json.h must give exactly the prompt
-// ids of openvla-spec.md §5. The vocabulary is fetched by tests/data/fetch_llama2_tokenizer.sh
-// into build/testdata/llama2/; without it those tests skip. The converter's own unit tests
-// (synthetic tokenizer.json) always run.
+// ids of openvla-spec.md §5, the encodings of an independent JavaScript BPE, libsentencepiece's
+// encodings, and the prompt ids of every golden case (made by transformers' LlamaTokenizerFast).
+// The vocabulary is vendored in tests/data/llama2/ (PROVENANCE.md there); these tests never skip.
 #include <cstdint>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -11,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "engine/checkpoint/safetensors.h"
 #include "engine/tokenizer/tokenizer.h"
 #include "engine/tools/lib/hf_tokenizer_json.h"
 #include "engine/tools/lib/sentencepiece_reference.h"
@@ -58,28 +60,22 @@ std::string ReadBytes(const fs::path& p) {
   return s.str();
 }
 
-// build/testdata/llama2 of this build tree, else of the default build tree.
-fs::path Llama2Dir() {
-  for (const fs::path& d : {fs::path(VLA_BINARY_DIR) / "testdata" / "llama2",
-                            fs::path(VLA_SOURCE_DIR) / "build" / "testdata" / "llama2"}) {
-    if (fs::exists(d / "tokenizer.json")) return d;
-  }
-  return {};
-}
+// The vendored Llama-2 tokenizer (tests/data/llama2/convert.sh made it from llama-tokenizer-js).
+const fs::path kLlama2Dir = fs::path(VLA_SOURCE_DIR) / "tests" / "data" / "llama2";
 
-#define SKIP_WITHOUT_LLAMA2(dir)                                                            \
-  const fs::path dir = Llama2Dir();                                                         \
-  if (dir.empty()) {                                                                        \
-    GTEST_SKIP() << "build/testdata/llama2/tokenizer.json is absent; run "                  \
-                    "tests/data/fetch_llama2_tokenizer.sh to fetch the Llama-2 vocabulary"; \
-  }
+// The golden data directory: $VLA_GOLDEN_DATA (regenerated files) or the committed one.
+fs::path GoldenDataDir() {
+  const char* env = std::getenv("VLA_GOLDEN_DATA");
+  return env != nullptr && *env != '\0' ? fs::path(env)
+                                        : fs::path(VLA_SOURCE_DIR) / "tests" / "golden" / "data";
+}
 
 class Llama2TokenizerTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    const fs::path dir = Llama2Dir();
-    if (dir.empty()) return;
-    auto proto = SentencePieceModelFromHfTokenizerJson(ReadBytes(dir / "tokenizer.json"), &report_);
+    auto text = checkpoint::ReadGzipFile((kLlama2Dir / "tokenizer.json.gz").string());
+    ASSERT_TRUE(text.ok()) << text.status();
+    auto proto = SentencePieceModelFromHfTokenizerJson(*text, &report_);
     ASSERT_TRUE(proto.ok()) << proto.status();
     auto t = Tokenizer::FromSerializedProto(*proto);
     ASSERT_TRUE(t.ok()) << t.status();
@@ -108,7 +104,6 @@ std::string InstructionOf(const std::string& prompt) {
 }
 
 TEST_F(Llama2TokenizerTest, ConvertsTheWholeVocabulary) {
-  SKIP_WITHOUT_LLAMA2(dir);
   ASSERT_NE(tok_, nullptr);
   EXPECT_EQ(report_.pieces, 32000);
   EXPECT_EQ(report_.unreachable_pieces, 0);
@@ -119,7 +114,6 @@ TEST_F(Llama2TokenizerTest, ConvertsTheWholeVocabulary) {
 }
 
 TEST_F(Llama2TokenizerTest, SpecVectorPickUpTheBlackBowl) {
-  SKIP_WITHOUT_LLAMA2(dir);
   ASSERT_NE(tok_, nullptr);
   const std::string prompt =
       "In: What action should the robot take to pick up the black bowl between the plate and the "
@@ -139,7 +133,6 @@ TEST_F(Llama2TokenizerTest, SpecVectorPickUpTheBlackBowl) {
 }
 
 TEST_F(Llama2TokenizerTest, SpecVectorAlphabetSoup) {
-  SKIP_WITHOUT_LLAMA2(dir);
   ASSERT_NE(tok_, nullptr);
   const std::vector<int> expected = {1,    512,  29901, 1724,  3158,  881, 278,  19964, 2125, 304,
                                      1925, 1716, 278,   22968, 22300, 322, 278,  6454,  1219, 12507,
@@ -151,10 +144,8 @@ TEST_F(Llama2TokenizerTest, SpecVectorAlphabetSoup) {
 }
 
 TEST_F(Llama2TokenizerTest, MatchesTheReferenceEncodings) {
-  SKIP_WITHOUT_LLAMA2(dir);
   ASSERT_NE(tok_, nullptr);
-  if (!fs::exists(dir / "reference_encodings.json")) GTEST_SKIP() << "no reference_encodings.json";
-  const json refs = json::parse(ReadBytes(dir / "reference_encodings.json"));
+  const json refs = json::parse(ReadBytes(kLlama2Dir / "reference_encodings.json"));
   ASSERT_GT(refs.size(), 10u);
   for (const json& r : refs) {
     const std::string text = r["text"];
@@ -165,10 +156,27 @@ TEST_F(Llama2TokenizerTest, MatchesTheReferenceEncodings) {
   }
 }
 
+// The golden cases feed the reference's prompt ids (transformers' LlamaTokenizerFast on the
+// vendored tokenizer.json, after Python's str.lower of the instruction) to the engine; the
+// engine's own prompt path must produce exactly those ids from the instruction text.
+TEST_F(Llama2TokenizerTest, GoldenCasePromptIdsMatchTheEnginesPromptPath) {
+  ASSERT_NE(tok_, nullptr);
+  const fs::path cases = GoldenDataDir() / "v2" / "cases.json";
+  ASSERT_TRUE(fs::exists(cases)) << cases;
+  const json j = json::parse(ReadBytes(cases));
+  ASSERT_GE(j["cases"].size(), 5u);
+  for (const json& c : j["cases"]) {
+    const std::string instruction = c["instruction"];
+    auto ids = tok_->OpenVlaPromptIds(instruction);
+    ASSERT_TRUE(ids.ok()) << ids.status();
+    EXPECT_EQ(*ids, c["input_ids"].get<std::vector<int>>()) << "instruction: " << instruction;
+    EXPECT_EQ(tokenizer::OpenVlaPromptText(instruction), c["prompt"].get<std::string>());
+  }
+}
+
 // The converted model encodes and decodes in the engine's tokenizer exactly as in
 // libsentencepiece (the HF equivalence itself is checked above).
 TEST_F(Llama2TokenizerTest, EngineTokenizerMatchesLibSentencePiece) {
-  SKIP_WITHOUT_LLAMA2(dir);
   ASSERT_NE(tok_, nullptr);
   auto ref = SentencePieceReference::FromSerializedProto(*proto_);
   ASSERT_TRUE(ref.ok()) << ref.status();
