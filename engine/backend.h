@@ -105,6 +105,12 @@ class Backend {
   virtual void AttentionProbs(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
                               std::span<const uint8_t> key_visible, const AttentionShape& shape,
                               const Tensor& probs) = 0;
+  // head_mean [R, n]: row w = the mean over h < num_heads of probs row w * num_heads + h
+  // (probs [R * num_heads, n], as AttentionProbs lays them out).
+  virtual void HeadMean(const Tensor& probs, int num_heads, const Tensor& head_mean) = 0;
+  // out [1, R]: out[0, r] = −Σ_j x[r, j] · ln(x[r, j] + 1e-10) for x [R, n] (a distribution per
+  // row); f32 accumulation.
+  virtual void RowEntropy(const Tensor& x, const Tensor& out) = 0;
   // Image [3*H, W] (channel planes stacked) → patches [(H/p)*(W/p), 3*p*p], row-major patch
   // order, each row (c, ky, kx) like a Conv2d weight [D, 3, p, p].
   virtual void Patchify(const Tensor& image, int height, int width, int patch,

@@ -271,6 +271,28 @@ class CpuBackend final : public Backend {
     }
   }
 
+  void HeadMean(const Tensor& probs, int num_heads, const Tensor& head_mean) override {
+    VLA_CHECK(probs.rows() == head_mean.rows() * num_heads && probs.cols() == head_mean.cols());
+    for (int64_t w = 0; w < head_mean.rows(); ++w) {
+      float* out = head_mean.row<float>(w);
+      for (int64_t j = 0; j < head_mean.cols(); ++j) {
+        double s = 0;
+        for (int h = 0; h < num_heads; ++h) s += probs.row<float>(w * num_heads + h)[j];
+        out[j] = static_cast<float>(s / num_heads);
+      }
+    }
+  }
+
+  void RowEntropy(const Tensor& x, const Tensor& out) override {
+    VLA_CHECK(out.rows() == 1 && out.cols() == x.rows());
+    for (int64_t r = 0; r < x.rows(); ++r) {
+      const float* xr = x.row<float>(r);
+      double e = 0;
+      for (int64_t j = 0; j < x.cols(); ++j) e -= xr[j] * std::log(xr[j] + 1e-10);
+      out.ptr<float>()[r] = static_cast<float>(e);
+    }
+  }
+
   void Patchify(const Tensor& image, int height, int width, int patch,
                 const Tensor& patches) override {
     const int gh = height / patch, gw = width / patch;

@@ -362,6 +362,21 @@ class CudaBackend final : public Backend {
     Note(cuda::AttentionProbs(a, probs.data(), probs.stride(), ctx_->stream), "AttentionProbs");
   }
 
+  void HeadMean(const Tensor& probs, int num_heads, const Tensor& head_mean) override {
+    VLA_CHECK(probs.rows() == head_mean.rows() * num_heads && probs.cols() == head_mean.cols());
+    Enter();
+    Note(cuda::HeadMean(probs.data(), probs.stride(), num_heads, head_mean.data(),
+                        head_mean.stride(), head_mean.rows(), head_mean.cols(), ctx_->stream),
+         "HeadMean");
+  }
+
+  void RowEntropy(const Tensor& x, const Tensor& out) override {
+    VLA_CHECK(out.rows() == 1 && out.cols() == x.rows());
+    Enter();
+    Note(cuda::RowEntropy(x.data(), x.stride(), x.rows(), x.cols(), out.data(), ctx_->stream),
+         "RowEntropy");
+  }
+
   void Patchify(const Tensor& image, int height, int width, int patch,
                 const Tensor& patches) override {
     const int gh = height / patch, gw = width / patch;

@@ -90,6 +90,13 @@ cudaError_t AttentionProbs(const AttentionArgs& a, void* probs, int64_t sp, cuda
 // The largest head_dim the attention kernels support.
 inline constexpr int kMaxHeadDim = 256;
 
+// mean[w, j] = mean over h of probs[w * num_heads + h, j]; mean [rows, cols].
+cudaError_t HeadMean(const void* probs, int64_t sp, int num_heads, void* mean, int64_t sm,
+                     int64_t rows, int64_t cols, cudaStream_t stream);
+// out[r] = −Σ_j x[r, j] ln(x[r, j] + 1e-10), out contiguous [rows].
+cudaError_t RowEntropy(const void* x, int64_t sx, int64_t rows, int64_t cols, void* out,
+                       cudaStream_t stream);
+
 // image [3*height, width] → patches [(height/p)*(width/p), 3*p*p], rows (c, ky, kx).
 cudaError_t Patchify(const void* image, int64_t si, int height, int width, int patch,
                      void* patches, int64_t sp, cudaStream_t stream);

@@ -2,6 +2,7 @@
 // One block per row; f32 partial sums reduced through warp shuffles and shared memory.
 #include <cuda_bf16.h>
 
+#include <algorithm>
 #include <cfloat>
 
 #include "engine/cuda/kernels.h"
@@ -97,7 +98,50 @@ __global__ void ArgmaxKernel(const bf16* x, int64_t sx, int64_t cols, int32_t* o
   }
 }
 
+__global__ void RowEntropyKernel(const bf16* x, int64_t sx, int64_t cols, bf16* out) {
+  const bf16* xr = x + blockIdx.x * sx;
+  float e = 0.f;
+  for (int64_t c = threadIdx.x; c < cols; c += kThreads) {
+    const float v = __bfloat162float(xr[c]);
+    e -= v * logf(v + 1e-10f);
+  }
+  e = BlockSum(e);
+  if (threadIdx.x == 0) out[blockIdx.x] = __float2bfloat16_rn(e);
+}
+
+__global__ void HeadMeanKernel(const bf16* probs, int64_t sp, int heads, bf16* mean, int64_t sm,
+                               int64_t rows, int64_t cols) {
+  const int64_t n = rows * cols;
+  for (int64_t i = blockIdx.x * int64_t{blockDim.x} + threadIdx.x; i < n;
+       i += int64_t{gridDim.x} * blockDim.x) {
+    const int64_t w = i / cols, j = i % cols;
+    float s = 0.f;
+    for (int h = 0; h < heads; ++h) s += __bfloat162float(probs[(w * heads + h) * sp + j]);
+    mean[w * sm + j] = __float2bfloat16_rn(s / static_cast<float>(heads));
+  }
+}
+
 }  // namespace
+
+cudaError_t HeadMean(const void* probs, int64_t sp, int num_heads, void* mean, int64_t sm,
+                     int64_t rows, int64_t cols, cudaStream_t stream) {
+  const int64_t n = rows * cols;
+  if (n > 0) {
+    const unsigned blocks = static_cast<unsigned>(std::min<int64_t>((n + 255) / 256, 65535 * 8));
+    HeadMeanKernel<<<blocks, 256, 0, stream>>>(static_cast<const bf16*>(probs), sp, num_heads,
+                                               static_cast<bf16*>(mean), sm, rows, cols);
+  }
+  return cudaGetLastError();
+}
+
+cudaError_t RowEntropy(const void* x, int64_t sx, int64_t rows, int64_t cols, void* out,
+                       cudaStream_t stream) {
+  if (rows > 0) {
+    RowEntropyKernel<<<static_cast<unsigned>(rows), kThreads, 0, stream>>>(
+        static_cast<const bf16*>(x), sx, cols, static_cast<bf16*>(out));
+  }
+  return cudaGetLastError();
+}
 
 cudaError_t LayerNorm(const void* x, int64_t sx, const void* w, const void* b, float eps,
                       void* y, int64_t sy, int64_t rows, int64_t cols, cudaStream_t stream) {

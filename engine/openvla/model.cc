@@ -403,17 +403,25 @@ struct OpenVlaModel::Impl {
     }
     Dump("llm.inputs_embeds", x);
 
-    for (auto& it : items) {
+    std::vector<StatsAccumulators> acc(items.size());
+    for (size_t i = 0; i < items.size(); ++i) {
+      PrefillItem& it = items[i];
       it.tokens_per_layer.assign(L, 0);
       it.stats = AttentionStats{};
       if (it.capture != nullptr) {
         const int nt = static_cast<int>(it.text_ids.size()) - 1;
         it.stats.num_text = nt;
-        if (it.capture->text_to_vision_mean) it.stats.text_to_vision_mean.assign(nt * kNumVisualTokens, 0.f);
         it.stats.layers = it.capture->layers;
-        it.stats.layer_text_to_vision.assign(it.capture->layers.size(),
-                                             std::vector<float>(nt * kNumVisualTokens, 0.f));
-        if (it.capture->layer_entropy) it.stats.layer_entropy.assign(L, 0.f);
+        if (it.capture->text_to_vision_mean) {
+          ASSIGN_OR_RETURN(acc[i].mean, Alloc(nt, kNumVisualTokens));
+        }
+        for (size_t j = 0; j < it.capture->layers.size(); ++j) {
+          ASSIGN_OR_RETURN(Tensor a, Alloc(nt, kNumVisualTokens));
+          acc[i].layers.push_back(a);
+        }
+        if (it.capture->layer_entropy) {
+          ASSIGN_OR_RETURN(acc[i].entropy, Alloc(L, nt));
+        }
       }
     }
     std::vector<std::vector<double>> attn_pairs(items.size(), std::vector<double>(L, 0.0));
@@ -447,8 +455,7 @@ struct OpenVlaModel::Impl {
       be->MatMul(h, ly.wqkv, Tensor(), qkv);
       const Tensor q = qkv.ColSlice(0, d), k = qkv.ColSlice(d, d + kvd),
                    v = qkv.ColSlice(d + kvd, d + 2 * kvd);
-      be->Rope(q, pos, t.head_dim(), t.rope_theta);
-      be->Rope(k, pos, t.head_dim(), t.rope_theta);
+      be->Rope(qkv.ColSlice(0, d + kvd), pos, t.head_dim(), t.rope_theta);  // Q and K heads
 
       // Per item: write fresh K/V at their positions, then attend over the whole prompt range.
       int64_t begin = 0;
@@ -470,7 +477,8 @@ struct OpenVlaModel::Impl {
           attn_pairs[i][l] += vis;
         }
         if (it.capture != nullptr) {
-          RETURN_IF_ERROR(CaptureStats(it, l, q.RowSlice(begin, end), ipos, kc, visible, as, n));
+          RETURN_IF_ERROR(
+              CaptureStats(it, l, q.RowSlice(begin, end), ipos, kc, visible, as, n, acc[i]));
         }
         begin = end;
       }
@@ -488,13 +496,8 @@ struct OpenVlaModel::Impl {
       be->Add(x, o);
       Dump(absl::StrCat("llm.l", l, ".out"), x);
     }
-    for (auto& it : items) {
-      if (it.capture == nullptr) continue;
-      const float denom = static_cast<float>(L) * t.num_attention_heads;
-      for (float& a : it.stats.text_to_vision_mean) a /= denom;
-      for (auto& m : it.stats.layer_text_to_vision) {
-        for (float& a : m) a /= t.num_attention_heads;
-      }
+    for (size_t i = 0; i < items.size(); ++i) {
+      if (items[i].capture != nullptr) RETURN_IF_ERROR(FinishStats(acc[i], L, items[i].stats));
     }
 
     // Last prompt row of every item → logits.
@@ -519,12 +522,22 @@ struct OpenVlaModel::Impl {
     return absl::OkStatus();
   }
 
-  // Text query rows of one item: head probabilities over the prompt keys, folded into the stats.
+  // Device-side sums of one item's attention statistics over the layers of a prefill; read
+  // back once, after the last layer (FinishStats), so capturing costs no per-layer sync.
+  struct StatsAccumulators {
+    Tensor mean;                 // [|W|, 256]: Σ over layers of the head-mean text→vision rows
+    std::vector<Tensor> layers;  // per requested layer: head-mean text→vision [|W|, 256]
+    Tensor entropy;              // [L, |W|]: entropy of each text row's head-mean distribution
+  };
+
+  // Text query rows of one item at layer l: head-mean probabilities over the prompt keys,
+  // folded into the accumulators.
   absl::Status CaptureStats(PrefillItem& it, int l, const Tensor& q, std::span<const int32_t> ipos,
                             const Tensor& kc, const std::vector<uint8_t>& visible,
-                            const AttentionShape& as, int n) {
+                            const AttentionShape& as, int n, StatsAccumulators& acc) {
     const AttentionCapture& cap = *it.capture;
-    const bool want_layer = std::find(cap.layers.begin(), cap.layers.end(), l) != cap.layers.end();
+    const auto slot = std::find(cap.layers.begin(), cap.layers.end(), l);
+    const bool want_layer = slot != cap.layers.end();
     if (!cap.text_to_vision_mean && !want_layer && !cap.layer_entropy) return absl::OkStatus();
     const int text_start = 1 + kNumVisualTokens;
     std::vector<int32_t> trow_idx, tpos;
@@ -535,43 +548,45 @@ struct OpenVlaModel::Impl {
       }
     }
     const int nt = static_cast<int>(trow_idx.size());
+    // Every text row is computed in every layer (plans touch visual tokens only).
+    VLA_CHECK(nt == it.stats.num_text);
     if (nt == 0) return absl::OkStatus();
     const int H = as.num_heads;
     ASSIGN_OR_RETURN(Tensor qt, Alloc(nt, q.cols()));
     be->GatherRows(q, trow_idx, qt);
     ASSIGN_OR_RETURN(Tensor probs, Alloc(static_cast<int64_t>(nt) * H, n));
     be->AttentionProbs(qt, tpos, kc, visible, as, probs);
-    std::vector<float> p(probs.numel());
-    RETURN_IF_ERROR(be->Download(probs, p));
-    const size_t layer_slot =
-        want_layer ? std::find(cap.layers.begin(), cap.layers.end(), l) - cap.layers.begin() : 0;
-    double entropy_sum = 0;
-    std::vector<double> mean_row(n);
-    for (int w = 0; w < nt; ++w) {
-      const int wi = tpos[w] - text_start;  // index into W
-      std::fill(mean_row.begin(), mean_row.end(), 0.0);
-      for (int h = 0; h < H; ++h) {
-        const float* pr = &p[(static_cast<size_t>(w) * H + h) * n];
-        for (int j = 0; j < n; ++j) mean_row[j] += pr[j];
-        if (cap.text_to_vision_mean) {
-          float* acc = &it.stats.text_to_vision_mean[static_cast<size_t>(wi) * kNumVisualTokens];
-          for (int j = 0; j < kNumVisualTokens; ++j) acc[j] += pr[j + 1];
-        }
-      }
-      if (want_layer) {
-        float* acc = &it.stats.layer_text_to_vision[layer_slot][static_cast<size_t>(wi) * kNumVisualTokens];
-        for (int j = 0; j < kNumVisualTokens; ++j) acc[j] += static_cast<float>(mean_row[j + 1]);
-      }
-      if (cap.layer_entropy) {
-        double e = 0;
-        for (int j = 0; j < n; ++j) {
-          const double a = mean_row[j] / H;
-          e -= a * std::log(a + 1e-10);
-        }
-        entropy_sum += e;
+    ASSIGN_OR_RETURN(Tensor mean, Alloc(nt, n));
+    be->HeadMean(probs, H, mean);
+    const Tensor to_vision = mean.ColSlice(1, 1 + kNumVisualTokens);
+    if (cap.text_to_vision_mean) be->Add(acc.mean, to_vision);
+    if (want_layer) be->Copy(to_vision, acc.layers[slot - cap.layers.begin()]);
+    if (cap.layer_entropy) be->RowEntropy(mean, acc.entropy.RowSlice(l, l + 1));
+    return absl::OkStatus();
+  }
+
+  absl::Status FinishStats(const StatsAccumulators& acc, int num_layers, AttentionStats& stats) {
+    const int nt = stats.num_text;
+    if (!acc.mean.empty()) {
+      stats.text_to_vision_mean.resize(acc.mean.numel());
+      RETURN_IF_ERROR(be->Download(acc.mean, stats.text_to_vision_mean));
+      for (float& a : stats.text_to_vision_mean) a /= static_cast<float>(num_layers);
+    }
+    stats.layer_text_to_vision.assign(acc.layers.size(), {});
+    for (size_t j = 0; j < acc.layers.size(); ++j) {
+      stats.layer_text_to_vision[j].resize(acc.layers[j].numel());
+      RETURN_IF_ERROR(be->Download(acc.layers[j], stats.layer_text_to_vision[j]));
+    }
+    if (!acc.entropy.empty()) {
+      std::vector<float> e(acc.entropy.numel());
+      RETURN_IF_ERROR(be->Download(acc.entropy, e));
+      stats.layer_entropy.assign(num_layers, 0.f);
+      for (int l = 0; l < num_layers; ++l) {
+        double sum = 0;
+        for (int w = 0; w < nt; ++w) sum += e[static_cast<size_t>(l) * nt + w];
+        stats.layer_entropy[l] = nt > 0 ? static_cast<float>(sum / nt) : 0.f;
       }
     }
-    if (cap.layer_entropy) it.stats.layer_entropy[l] = static_cast<float>(entropy_sum / nt);
     return absl::OkStatus();
   }
 
@@ -622,8 +637,7 @@ struct OpenVlaModel::Impl {
       const LlamaLayer& ly = layers[l];
       be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
       be->MatMul(h, ly.wqkv, Tensor(), qkv);
-      be->Rope(q, pos, t.head_dim(), t.rope_theta);
-      be->Rope(k, pos, t.head_dim(), t.rope_theta);
+      be->Rope(qkv.ColSlice(0, d + kvd), pos, t.head_dim(), t.rope_theta);  // Q and K heads
       for (int64_t i = 0; i < B; ++i) {
         visible[i] = VisibleKeys(items[i].plan, l, pos[i] + 1);
         sessions[i] = DecodeSession{items[i].kv->k(l), items[i].kv->v(l), pos[i], visible[i]};
