@@ -322,32 +322,35 @@ class CudaBackend final : public Backend {
     VLA_CHECK(s.head_dim <= cuda::kMaxHeadDim);
     if (B == 0) return;
     Enter();
-    std::vector<cuda::DecodeSlot> slots(B);
-    for (int64_t b = 0; b < B; ++b) {
-      const DecodeSession& ds = sessions[b];
-      VLA_CHECK(ds.position >= 0 && ds.position < ds.k_cache.rows() &&
-                ds.position < ds.v_cache.rows() && ds.k_cache.cols() == k_new.cols());
-      VLA_CHECK(ds.key_visible.empty() ||
-                static_cast<int64_t>(ds.key_visible.size()) == ds.position + 1);
-      cuda::DecodeSlot& slot = slots[b];
-      slot.k = ds.k_cache.data();
-      slot.v = ds.v_cache.data();
-      slot.sk = ds.k_cache.stride();
-      slot.sv = ds.v_cache.stride();
-      slot.position = ds.position;
-      if (!ds.key_visible.empty()) {
-        slot.key_visible =
-            static_cast<const uint8_t*>(Stage(ds.key_visible.data(), ds.key_visible.size()));
-        if (slot.key_visible == nullptr) return;
+    // Up to kMaxDecodeSlots sessions per launch, their slots passed by value.
+    for (int64_t first = 0; first < B; first += cuda::kMaxDecodeSlots) {
+      const int n = static_cast<int>(std::min<int64_t>(cuda::kMaxDecodeSlots, B - first));
+      cuda::DecodeSlots slots;
+      for (int j = 0; j < n; ++j) {
+        const DecodeSession& ds = sessions[first + j];
+        VLA_CHECK(ds.position >= 0 && ds.position < ds.k_cache.rows() &&
+                  ds.position < ds.v_cache.rows() && ds.k_cache.cols() == k_new.cols());
+        VLA_CHECK(ds.key_visible.empty() ||
+                  static_cast<int64_t>(ds.key_visible.size()) == ds.position + 1);
+        cuda::DecodeSlot& slot = slots.slot[j];
+        slot.k = ds.k_cache.data();
+        slot.v = ds.v_cache.data();
+        slot.sk = ds.k_cache.stride();
+        slot.sv = ds.v_cache.stride();
+        slot.position = ds.position;
+        if (!ds.key_visible.empty()) {
+          slot.key_visible =
+              static_cast<const uint8_t*>(Stage(ds.key_visible.data(), ds.key_visible.size()));
+          if (slot.key_visible == nullptr) return;
+        }
       }
+      const Tensor qb = q.RowSlice(first, first + n), kb = k_new.RowSlice(first, first + n),
+                   vb = v_new.RowSlice(first, first + n), ob = out.RowSlice(first, first + n);
+      Note(cuda::DecodeAttention(qb.data(), qb.stride(), kb.data(), kb.stride(), vb.data(),
+                                 vb.stride(), slots, n, s.num_heads, s.num_kv_heads, s.head_dim,
+                                 s.scale, ob.data(), ob.stride(), ctx_->stream),
+           "DecodeAttention");
     }
-    const auto* d_slots =
-        static_cast<const cuda::DecodeSlot*>(Stage(slots.data(), slots.size() * sizeof(slots[0])));
-    if (d_slots == nullptr) return;
-    Note(cuda::DecodeAttention(q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(),
-                               v_new.stride(), d_slots, B, s.num_heads, s.num_kv_heads,
-                               s.head_dim, s.scale, out.data(), out.stride(), ctx_->stream),
-         "DecodeAttention");
   }
 
   void AttentionProbs(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
@@ -455,6 +458,7 @@ class CudaBackend final : public Backend {
     if (ring_pos_ + need > kRingBytes) {
       RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream)));
       ring_pos_ = 0;
+      ++ring_lap_;
     }
     *offset = ring_pos_;
     ring_pos_ += need;
@@ -465,6 +469,14 @@ class CudaBackend final : public Backend {
   // which first waits for them). Null on failure (recorded for Synchronize).
   const void* Stage(const void* host, size_t bytes) {
     if (bytes == 0) return nullptr;
+    // The same array staged again since the ring last wrapped (the positions of every layer's
+    // RoPE, the key masks of a decode pass) is already on the device: reuse it, no copy.
+    for (const StagedArray& r : recent_) {
+      if (r.lap == ring_lap_ && r.bytes == bytes &&
+          std::memcmp(host_ring_ + r.offset, host, bytes) == 0) {
+        return dev_ring_ + r.offset;
+      }
+    }
     size_t off = 0;
     absl::Status s = ReserveRing(bytes, &off);
     if (!s.ok()) {
@@ -478,6 +490,8 @@ class CudaBackend final : public Backend {
       Note(e, "staging copy");
       return nullptr;
     }
+    recent_[recent_next_] = StagedArray{ring_lap_, off, bytes};
+    recent_next_ = (recent_next_ + 1) % kRecent;
     return dev_ring_ + off;
   }
   const int32_t* StageIndices(std::span<const int32_t> v) {
@@ -610,6 +624,14 @@ class CudaBackend final : public Backend {
   uint8_t* host_ring_ = nullptr;
   uint8_t* dev_ring_ = nullptr;
   size_t ring_pos_ = 0;
+  uint64_t ring_lap_ = 0;  // bumped at every wrap: older offsets may be overwritten
+  struct StagedArray {
+    uint64_t lap = ~uint64_t{0};
+    size_t offset = 0, bytes = 0;
+  };
+  static constexpr int kRecent = 4;
+  StagedArray recent_[kRecent];
+  int recent_next_ = 0;
   std::map<GemmKey, GemmPlan> plans_;
   absl::Status deferred_;
 };

@@ -75,14 +75,19 @@ struct DecodeSlot {
   void* v = nullptr;
   int64_t sk = 0, sv = 0;
   int32_t position = 0;                  // the new row's position (= its row in the cache)
-  const uint8_t* key_visible = nullptr;  // [position + 1] or null
+  const uint8_t* key_visible = nullptr;  // [position + 1] (device) or null
 };
-// For each session b: writes k_new/v_new row b at row slots[b].position of its caches, then
-// out row b = causal attention of q row b over cache rows [0, position] (masked).
-// `slots` is a device array of num_sessions entries.
+// Sessions per launch: the slots travel by value as a kernel parameter (no staging copy).
+inline constexpr int kMaxDecodeSlots = 64;
+struct DecodeSlots {
+  DecodeSlot slot[kMaxDecodeSlots];
+};
+// For each session b < num_sessions (<= kMaxDecodeSlots): writes k_new/v_new row b at row
+// slots.slot[b].position of its caches, then out row b = causal attention of q row b over cache
+// rows [0, position] (masked).
 cudaError_t DecodeAttention(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
-                            const void* v_new, int64_t sv_new, const DecodeSlot* slots,
-                            int64_t num_sessions, int num_heads, int num_kv_heads, int head_dim,
+                            const void* v_new, int64_t sv_new, const DecodeSlots& slots,
+                            int num_sessions, int num_heads, int num_kv_heads, int head_dim,
                             float scale, void* out, int64_t so, cudaStream_t stream);
 // probs [num_q * H, num_k] (stride sp): row i*H + h = the softmax of query i, head h; masked and
 // causally hidden keys get 0.
