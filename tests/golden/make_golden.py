@@ -489,6 +489,24 @@ def _versions():
             v[mod] = getattr(m, "__version__", "?")
         except Exception as e:  # pragma: no cover
             v[mod] = f"missing ({e.__class__.__name__})"
+    v["zlib"] = zlib.ZLIB_RUNTIME_VERSION          # the gzip bytes depend on it
+    # On Debian, the packages behind torch's numerics (a security update keeps
+    # torch.__version__ but may change the bits): recorded so that a byte
+    # difference with "the same versions" really means the same stack.
+    import shutil
+    import subprocess
+    if shutil.which("dpkg-query"):
+        pkgs = ("python3-torch", "python3-numpy", "python3-pil", "libopenblas0-pthread",
+                "libdnnl2", "libsleef3", "zlib1g")
+        try:
+            out = subprocess.run(["dpkg-query", "-W", "-f=${Package} ${Version}\\n", *pkgs],
+                                 capture_output=True, text=True, timeout=60).stdout
+        except (OSError, subprocess.SubprocessError):  # pragma: no cover
+            out = ""
+        for line in out.splitlines():
+            name, _, ver = line.partition(" ")
+            if ver:
+                v[f"deb:{name}"] = ver
     return v
 
 
