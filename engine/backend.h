@@ -64,6 +64,8 @@ class Backend {
 
   // y = x · wᵀ (+ bias). x [M, K], w [N, K], bias [1, N] or empty, y [M, N].
   virtual void MatMul(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y) = 0;
+  // y += x · wᵀ (the residual connection fused into the projection). Shapes as MatMul.
+  virtual void MatMulAdd(const Tensor& x, const Tensor& w, const Tensor& y) = 0;
   // Row-wise LayerNorm with affine weight and bias [1, D].
   virtual void LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps,
                          const Tensor& y) = 0;

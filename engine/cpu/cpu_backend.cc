@@ -93,6 +93,15 @@ class CpuBackend final : public Backend {
     }
   }
 
+  void MatMulAdd(const Tensor& x, const Tensor& w, const Tensor& y) override {
+    VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && y.cols() == w.rows());
+    if (x.rows() == 0) return;
+    cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, static_cast<int>(x.rows()),
+                static_cast<int>(w.rows()), static_cast<int>(x.cols()), 1.0f, x.ptr<float>(),
+                static_cast<int>(x.stride()), w.ptr<float>(), static_cast<int>(w.stride()), 1.0f,
+                y.ptr<float>(), static_cast<int>(y.stride()));
+  }
+
   void LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps,
                  const Tensor& y) override {
     VLA_CHECK(x.rows() == y.rows() && x.cols() == y.cols() && w.numel() == x.cols());

@@ -190,20 +190,12 @@ class CudaBackend final : public Backend {
   }
 
   void MatMul(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y) override {
-    VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && y.cols() == w.rows());
     VLA_CHECK(bias.empty() || (bias.numel() == y.cols() && bias.contiguous()));
-    if (x.rows() == 0 || y.cols() == 0) return;
-    Enter();
-    // Decode-sized M streams the weights through the skinny kernel; the rest goes to cuBLASLt.
-    if (x.rows() <= cuda::kMaxGemvRows &&
-        cuda::GemvSupports(x.data(), x.stride(), w.data(), w.stride(), x.rows(), x.cols())) {
-      Note(cuda::Gemv(x.data(), x.stride(), w.data(), w.stride(),
-                      bias.empty() ? nullptr : bias.data(), y.data(), y.stride(), x.rows(),
-                      w.rows(), x.cols(), ctx_->stream),
-           "MatMul (gemv)");
-      return;
-    }
-    Gemm(x, w, bias, y);
+    Product(x, w, bias, y, /*accumulate=*/false);
+  }
+
+  void MatMulAdd(const Tensor& x, const Tensor& w, const Tensor& y) override {
+    Product(x, w, Tensor(), y, /*accumulate=*/true);
   }
 
   void LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps,
@@ -522,6 +514,24 @@ class CudaBackend final : public Backend {
     return true;
   }
 
+  // y = x wᵀ + bias (+ y when accumulating). Decode-sized M streams the weights through the
+  // skinny kernel; the rest goes to cuBLASLt.
+  void Product(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y,
+               bool accumulate) {
+    VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && y.cols() == w.rows());
+    if (x.rows() == 0 || y.cols() == 0) return;
+    Enter();
+    if (x.rows() <= cuda::kMaxGemvRows &&
+        cuda::GemvSupports(x.data(), x.stride(), w.data(), w.stride(), x.rows(), x.cols())) {
+      Note(cuda::Gemv(x.data(), x.stride(), w.data(), w.stride(),
+                      bias.empty() ? nullptr : bias.data(), y.data(), y.stride(), x.rows(),
+                      w.rows(), x.cols(), accumulate, ctx_->stream),
+           "MatMul (gemv)");
+      return;
+    }
+    Gemm(x, w, bias, y, accumulate);
+  }
+
   // One cuBLASLt problem: descriptors and the heuristic's algorithm, made once per key.
   struct GemmPlan {
     cublasLtMatmulDesc_t desc = nullptr;
@@ -536,16 +546,17 @@ class CudaBackend final : public Backend {
     }
   };
   using GemmKey = std::tuple<int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, bool, int, int,
-                             int, int>;
+                             int, int, bool>;
 
   // Row-major y[M,N] = x[M,K] w[N,K]ᵀ is column-major yᵀ[N,M] = op(A) B with A = w viewed as
   // K x N (ld = w.stride) transposed, B = x viewed as K x M (ld = x.stride).
-  void Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y) {
+  void Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y,
+            bool accumulate) {
     const int64_t M = x.rows(), N = w.rows(), K = x.cols();
     const bool has_bias = !bias.empty();
     const GemmKey key{M, N, K, x.stride(), w.stride(), y.stride(), has_bias,
                       AlignmentOf(w.data()), AlignmentOf(x.data()), AlignmentOf(y.data()),
-                      has_bias ? AlignmentOf(bias.data()) : 0};
+                      has_bias ? AlignmentOf(bias.data()) : 0, accumulate};
     auto it = plans_.find(key);
     if (it == plans_.end()) it = plans_.emplace(key, MakeGemmPlan(key)).first;
     GemmPlan& p = it->second;
@@ -557,7 +568,7 @@ class CudaBackend final : public Backend {
       const void* bp = bias.data();
       cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &bp, sizeof(bp));
     }
-    const float alpha = 1.f, beta = 0.f;
+    const float alpha = 1.f, beta = accumulate ? 1.f : 0.f;
     const cublasStatus_t st =
         cublasLtMatmul(lt_, p.desc, &alpha, w.data(), p.a, x.data(), p.b, &beta, y.data(), p.c,
                        y.data(), p.c, &p.algo, workspace_, kWorkspaceBytes, ctx_->stream);
@@ -569,7 +580,7 @@ class CudaBackend final : public Backend {
   }
 
   GemmPlan MakeGemmPlan(const GemmKey& key) {
-    const auto [M, N, K, sx, sw, sy, has_bias, al_w, al_x, al_y, al_b] = key;
+    const auto [M, N, K, sx, sw, sy, has_bias, al_w, al_x, al_y, al_b, accumulate] = key;
     GemmPlan p;
     bool good = cublasLtMatmulDescCreate(&p.desc, CUBLAS_COMPUTE_32F, CUDA_R_32F) ==
                 CUBLAS_STATUS_SUCCESS;

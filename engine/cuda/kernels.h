@@ -44,13 +44,15 @@ cudaError_t ScatterRows(const void* src, int64_t ss, const int32_t* idx, void* d
 cudaError_t Rope(void* x, int64_t sx, const int32_t* pos, int64_t rows, int64_t cols,
                  int head_dim, float theta, cudaStream_t stream);
 
-// Skinny GEMM (decode): y[M, N] = x[M, K] · w[N, K]ᵀ (+ bias[N], may be null), M <= 8.
+// Skinny GEMM (decode): y[M, N] = x[M, K] · w[N, K]ᵀ (+ bias[N], may be null) (+ y when
+// `accumulate`), M <= 8.
 inline constexpr int64_t kMaxGemvRows = 8;
 // Whether Gemv handles this operand layout (K and both row strides multiples of 8 elements,
 // x and w 16-byte aligned); otherwise the caller uses a GEMM.
 bool GemvSupports(const void* x, int64_t sx, const void* w, int64_t sw, int64_t M, int64_t K);
 cudaError_t Gemv(const void* x, int64_t sx, const void* w, int64_t sw, const void* bias, void* y,
-                 int64_t sy, int64_t M, int64_t N, int64_t K, cudaStream_t stream);
+                 int64_t sy, int64_t M, int64_t N, int64_t K, bool accumulate,
+                 cudaStream_t stream);
 
 struct AttentionArgs {
   const void* q = nullptr;

@@ -31,7 +31,7 @@ template <int M>
 __global__ void __launch_bounds__(kWarpsPerBlock * 32)
     GemvKernel(const bf16* __restrict__ x, int64_t sx, const bf16* __restrict__ w, int64_t sw,
                const bf16* __restrict__ bias, bf16* __restrict__ y, int64_t sy, int64_t N,
-               int64_t K) {
+               int64_t K, bool accumulate) {
   const int lane = threadIdx.x % 32;
   const int64_t n = static_cast<int64_t>(blockIdx.x) * kWarpsPerBlock + threadIdx.x / 32;
   if (n >= N) return;
@@ -71,15 +71,19 @@ __global__ void __launch_bounds__(kWarpsPerBlock * 32)
   if (lane == 0) {
     const float b = bias != nullptr ? __bfloat162float(bias[n]) : 0.f;
 #pragma unroll
-    for (int m = 0; m < M; ++m) y[m * sy + n] = __float2bfloat16_rn(acc[m] + b);
+    for (int m = 0; m < M; ++m) {
+      const float old = accumulate ? __bfloat162float(y[m * sy + n]) : 0.f;
+      y[m * sy + n] = __float2bfloat16_rn(acc[m] + b + old);
+    }
   }
 }
 
 template <int M>
 void LaunchGemv(const bf16* x, int64_t sx, const bf16* w, int64_t sw, const bf16* bias, bf16* y,
-                int64_t sy, int64_t N, int64_t K, cudaStream_t stream) {
+                int64_t sy, int64_t N, int64_t K, bool accumulate, cudaStream_t stream) {
   const unsigned blocks = static_cast<unsigned>((N + kWarpsPerBlock - 1) / kWarpsPerBlock);
-  GemvKernel<M><<<blocks, kWarpsPerBlock * 32, 0, stream>>>(x, sx, w, sw, bias, y, sy, N, K);
+  GemvKernel<M><<<blocks, kWarpsPerBlock * 32, 0, stream>>>(x, sx, w, sw, bias, y, sy, N, K,
+                                                             accumulate);
 }
 
 bool Aligned16(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 15u) == 0; }
@@ -92,21 +96,22 @@ bool GemvSupports(const void* x, int64_t sx, const void* w, int64_t sw, int64_t 
 }
 
 cudaError_t Gemv(const void* x, int64_t sx, const void* w, int64_t sw, const void* bias, void* y,
-                 int64_t sy, int64_t M, int64_t N, int64_t K, cudaStream_t stream) {
+                 int64_t sy, int64_t M, int64_t N, int64_t K, bool accumulate,
+                 cudaStream_t stream) {
   if (!GemvSupports(x, sx, w, sw, M, K)) return cudaErrorInvalidValue;
   const auto* xb = static_cast<const bf16*>(x);
   const auto* wb = static_cast<const bf16*>(w);
   const auto* bb = static_cast<const bf16*>(bias);
   auto* yb = static_cast<bf16*>(y);
   switch (M) {
-    case 1: LaunchGemv<1>(xb, sx, wb, sw, bb, yb, sy, N, K, stream); break;
-    case 2: LaunchGemv<2>(xb, sx, wb, sw, bb, yb, sy, N, K, stream); break;
-    case 3: LaunchGemv<3>(xb, sx, wb, sw, bb, yb, sy, N, K, stream); break;
-    case 4: LaunchGemv<4>(xb, sx, wb, sw, bb, yb, sy, N, K, stream); break;
-    case 5: LaunchGemv<5>(xb, sx, wb, sw, bb, yb, sy, N, K, stream); break;
-    case 6: LaunchGemv<6>(xb, sx, wb, sw, bb, yb, sy, N, K, stream); break;
-    case 7: LaunchGemv<7>(xb, sx, wb, sw, bb, yb, sy, N, K, stream); break;
-    default: LaunchGemv<8>(xb, sx, wb, sw, bb, yb, sy, N, K, stream); break;
+    case 1: LaunchGemv<1>(xb, sx, wb, sw, bb, yb, sy, N, K, accumulate, stream); break;
+    case 2: LaunchGemv<2>(xb, sx, wb, sw, bb, yb, sy, N, K, accumulate, stream); break;
+    case 3: LaunchGemv<3>(xb, sx, wb, sw, bb, yb, sy, N, K, accumulate, stream); break;
+    case 4: LaunchGemv<4>(xb, sx, wb, sw, bb, yb, sy, N, K, accumulate, stream); break;
+    case 5: LaunchGemv<5>(xb, sx, wb, sw, bb, yb, sy, N, K, accumulate, stream); break;
+    case 6: LaunchGemv<6>(xb, sx, wb, sw, bb, yb, sy, N, K, accumulate, stream); break;
+    case 7: LaunchGemv<7>(xb, sx, wb, sw, bb, yb, sy, N, K, accumulate, stream); break;
+    default: LaunchGemv<8>(xb, sx, wb, sw, bb, yb, sy, N, K, accumulate, stream); break;
   }
   return cudaGetLastError();
 }

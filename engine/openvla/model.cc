@@ -483,17 +483,14 @@ struct OpenVlaModel::Impl {
         begin = end;
       }
       Dump(absl::StrCat("llm.l", l, ".attn_out"), attn);
-      ASSIGN_OR_RETURN(Tensor o, Alloc(M, d));
-      be->MatMul(attn, ly.wo, Tensor(), o);
-      be->Add(x, o);
+      be->MatMulAdd(attn, ly.wo, x);
       be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
       const int64_t m = t.intermediate_size;
       ASSIGN_OR_RETURN(Tensor gu, Alloc(M, 2 * m));
       ASSIGN_OR_RETURN(Tensor g, Alloc(M, m));
       be->MatMul(h, ly.gate_up, Tensor(), gu);
       be->SiluMul(gu.ColSlice(0, m), gu.ColSlice(m, 2 * m), g);
-      be->MatMul(g, ly.down, Tensor(), o);
-      be->Add(x, o);
+      be->MatMulAdd(g, ly.down, x);
       Dump(absl::StrCat("llm.l", l, ".out"), x);
     }
     for (size_t i = 0; i < items.size(); ++i) {
@@ -624,7 +621,6 @@ struct OpenVlaModel::Impl {
     ASSIGN_OR_RETURN(Tensor h, Alloc(B, d));
     ASSIGN_OR_RETURN(Tensor qkv, Alloc(B, d + 2 * kvd));
     ASSIGN_OR_RETURN(Tensor attn, Alloc(B, d));
-    ASSIGN_OR_RETURN(Tensor o, Alloc(B, d));
     ASSIGN_OR_RETURN(Tensor gu, Alloc(B, 2 * m));
     ASSIGN_OR_RETURN(Tensor g, Alloc(B, m));
     const Tensor q = qkv.ColSlice(0, d), k = qkv.ColSlice(d, d + kvd),
@@ -643,13 +639,11 @@ struct OpenVlaModel::Impl {
         sessions[i] = DecodeSession{items[i].kv->k(l), items[i].kv->v(l), pos[i], visible[i]};
       }
       be->DecodeAttention(q, k, v, sessions, as, attn);
-      be->MatMul(attn, ly.wo, Tensor(), o);
-      be->Add(x, o);
+      be->MatMulAdd(attn, ly.wo, x);
       be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
       be->MatMul(h, ly.gate_up, Tensor(), gu);
       be->SiluMul(gu.ColSlice(0, m), gu.ColSlice(m, 2 * m), g);
-      be->MatMul(g, ly.down, Tensor(), o);
-      be->Add(x, o);
+      be->MatMulAdd(g, ly.down, x);
     }
     std::vector<int32_t> all(B);
     for (int64_t i = 0; i < B; ++i) all[i] = static_cast<int32_t>(i);

@@ -18,10 +18,12 @@ struct MatMulCase {
   // (x_cols = 0: exactly k); the same for y with n.
   int64_t x_row = 0, x_col = 0, x_cols = 0;
   int64_t y_row = 0, y_col = 0, y_cols = 0;
+  // MatMulAdd: y starts as random values and receives y + x · wᵀ (no bias).
+  bool accumulate = false;
 };
 
 std::string Describe(const MatMulCase& c) {
-  return absl::StrCat("MatMul M=", c.m, " K=", c.k, " N=", c.n, c.bias ? " +bias" : "", " x@[",
+  return absl::StrCat(c.accumulate ? "MatMulAdd" : "MatMul", " M=", c.m, " K=", c.k, " N=", c.n, c.bias ? " +bias" : "", " x@[",
                       c.x_row, ",", c.x_col, "] of ", c.x_cols ? c.x_cols : c.k, " cols, y@[",
                       c.y_row, ",", c.y_col, "] of ", c.y_cols ? c.y_cols : c.n,
                       " cols; bf16 tolerance 1e-2 (bf16 output + rounded product before bias)");
@@ -36,6 +38,7 @@ class MatMulTest : public OpTest {
     const std::vector<float> x = in().Uniform((c.x_row + c.m) * xc, -1.0f, 1.0f);
     const std::vector<float> w = in().Uniform(c.n * c.k, -a, a);
     const std::vector<float> bias = in().Uniform(c.n, -0.5f, 0.5f);
+    const std::vector<float> y0 = in().Uniform((c.y_row + c.m) * yc, -2.0f, 2.0f);
     auto run = [&](Backend& b, std::vector<float>* out) {
       VLA_ASSERT_OK_AND_ASSIGN(Tensor tx, UploadNew(b, c.x_row + c.m, xc, x));
       VLA_ASSERT_OK_AND_ASSIGN(Tensor tw, WeightF32(b, c.n, c.k, w));
@@ -43,9 +46,19 @@ class MatMulTest : public OpTest {
       if (c.bias) {
         VLA_ASSERT_OK_AND_ASSIGN(tb, WeightF32(b, 1, c.n, bias));
       }
-      VLA_ASSERT_OK_AND_ASSIGN(Tensor ty, Poisoned(b, c.y_row + c.m, yc));
-      b.MatMul(tx.RowSlice(c.x_row, c.x_row + c.m).ColSlice(c.x_col, c.x_col + c.k), tw, tb,
-               ty.RowSlice(c.y_row, c.y_row + c.m).ColSlice(c.y_col, c.y_col + c.n));
+      Tensor ty;
+      if (c.accumulate) {
+        VLA_ASSERT_OK_AND_ASSIGN(ty, UploadNew(b, c.y_row + c.m, yc, y0));
+      } else {
+        VLA_ASSERT_OK_AND_ASSIGN(ty, Poisoned(b, c.y_row + c.m, yc));
+      }
+      const Tensor xv = tx.RowSlice(c.x_row, c.x_row + c.m).ColSlice(c.x_col, c.x_col + c.k);
+      const Tensor yv = ty.RowSlice(c.y_row, c.y_row + c.m).ColSlice(c.y_col, c.y_col + c.n);
+      if (c.accumulate) {
+        b.MatMulAdd(xv, tw, yv);
+      } else {
+        b.MatMul(xv, tw, tb, yv);
+      }
       VLA_ASSERT_OK_AND_ASSIGN(*out, Fetch(b, ty));
     };
     ExpectCudaMatchesCpu(run, yc, kTolMatMul, Describe(c));
@@ -68,6 +81,23 @@ TEST_F(MatMulTest, OddShapesWithAndWithoutBias) {
     Check({.m = 17, .k = 33, .n = 1, .bias = bias});
     Check({.m = 129, .k = 7, .n = 301, .bias = bias});
   }
+}
+
+// M <= 8 with K a multiple of 8 takes the CUDA backend's skinny GEMV; the others cuBLASLt.
+TEST_F(MatMulTest, DecodeSizedRowsEveryM) {
+  for (int64_t m = 1; m <= 9; ++m) {
+    Check({.m = m, .k = 344, .n = 131});
+    Check({.m = m, .k = 4096, .n = 40, .bias = true});
+  }
+  Check({.m = 4, .k = 128, .n = 64, .x_col = 128, .x_cols = 384});  // a Q block of a fused QKV
+}
+
+TEST_F(MatMulTest, MatMulAddAccumulatesIntoTheResidual) {
+  Check({.m = 1, .k = 128, .n = 128, .accumulate = true});    // decode o_proj (GEMV)
+  Check({.m = 6, .k = 344, .n = 128, .accumulate = true});    // decode down_proj, 6 sessions
+  Check({.m = 283, .k = 344, .n = 128, .accumulate = true});  // prefill (cuBLASLt, beta = 1)
+  Check({.m = 37, .k = 161, .n = 95, .accumulate = true});    // odd: K not a multiple of 8
+  Check({.m = 3, .k = 33, .n = 20, .y_row = 2, .y_col = 5, .y_cols = 40, .accumulate = true});
 }
 
 TEST_F(MatMulTest, ZeroRows) {

@@ -2,6 +2,7 @@
 
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <filesystem>
 #include <map>
 #include <nlohmann/json.hpp>
@@ -91,14 +92,36 @@ Init InitFor(const TensorSpec& t) {
   return {0.0, 1.0 / std::sqrt(static_cast<double>(fan_in))};
 }
 
+// The decoder layer of a q_proj / k_proj weight name ("language_model.model.layers.7.self_attn.
+// q_proj.weight" -> 7), or -1 for every other tensor.
+int QueryKeyLayer(const std::string& name) {
+  static const std::regex kQk(R"(language_model\.model\.layers\.([0-9]+)\.self_attn\.[qk]_proj\.weight)");
+  std::smatch m;
+  if (!std::regex_match(name, m, kQk)) return -1;
+  return std::stoi(m[1].str());
+}
+
 std::vector<float> RandomValues(const TensorSpec& t, uint64_t seed) {
   int64_t numel = 1;
   for (int64_t d : t.shape) numel *= d;
   // One independent stream per tensor, so a tensor's values depend only on (seed, name).
   SplitMix64 rng(SplitMix64(seed ^ Fnv1a64(t.name)).Next());
   const Init init = InitFor(t);
+  // Query/key rows of head h in decoder layer l get std sqrt(tau(l, h)) / sqrt(fan_in), so that
+  // the attention logits q.k / sqrt(head_dim) have std ~ tau (see the header). sqrt is
+  // correctly rounded (IEEE 754), so the bytes stay platform independent.
+  const int qk_layer = QueryKeyLayer(t.name);
+  const int64_t cols = t.shape.size() == 2 ? t.shape[1] : numel;
+  const int64_t head_dim = TinyOpenVlaConfig().text.head_dim();
   std::vector<float> v(static_cast<size_t>(numel));
-  for (float& x : v) x = static_cast<float>(init.mean + init.std * rng.Normal());
+  double std = init.std;
+  for (int64_t i = 0; i < numel; ++i) {
+    if (qk_layer >= 0 && i % cols == 0) {
+      const int head = static_cast<int>(i / cols / head_dim);
+      std = init.std * std::sqrt(TinyAttentionSharpness(seed, qk_layer, head));
+    }
+    v[static_cast<size_t>(i)] = static_cast<float>(init.mean + std * rng.Normal());
+  }
   return v;
 }
 
@@ -332,6 +355,19 @@ absl::Status WriteWeights(const fs::path& dir, const std::vector<TensorSpec>& sp
 
 }  // namespace
 
+double TinyAttentionSharpness(uint64_t seed, int layer, int head) {
+  if (const char* e = std::getenv("VLA_TINY_TAU")) {  // EXPERIMENT ONLY
+    double a, b, c;
+    if (std::sscanf(e, "%lf,%lf,%lf", &a, &b, &c) == 3) {
+      if (layer < 2) return a;
+      SplitMix64 r(seed ^ Fnv1a64("attention_sharpness") ^ (uint64_t(layer) << 32) ^ uint64_t(head));
+      const double u = static_cast<double>(r.Next() >> 11) * 0x1.0p-53;
+      return b + (c - b) * u;
+    }
+  }
+  return 1.0;
+}
+
 checkpoint::OpenVlaConfig TinyOpenVlaConfig() {
   checkpoint::OpenVlaConfig c;
   c.dino.embed_dim = 64;
@@ -355,7 +391,7 @@ checkpoint::OpenVlaConfig TinyOpenVlaConfig() {
   checkpoint::LlamaConfig& t = c.text;
   t.hidden_size = 128;
   t.intermediate_size = 344;
-  t.num_hidden_layers = 2;
+  t.num_hidden_layers = 16;
   t.num_attention_heads = 4;
   t.num_key_value_heads = 4;
   t.rms_norm_eps = 1e-6f;

@@ -41,4 +41,6 @@ checkpoint::OpenVlaConfig TinyOpenVlaConfig();
 // means the directory is complete. `shards` must be in [1, number of tensors].
 absl::Status WriteTinyModel(const std::string& dir, uint64_t seed, int shards);
 
+double TinyAttentionSharpness(uint64_t seed, int layer, int head);
+
 }  // namespace vla::tools
