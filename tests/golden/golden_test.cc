@@ -21,6 +21,7 @@
 #include <map>
 #include <memory>
 
+#include "absl/status/status.h"
 #include "engine/backend.h"
 #include "engine/checkpoint/model_config.h"
 #include "engine/checkpoint/safetensors.h"
@@ -35,6 +36,10 @@ namespace {
 namespace fs = std::filesystem;
 
 constexpr double kStageTol = 1e-4;
+// The CUDA backend (bf16 weights and activations, f32 accumulation) against the f32 reference:
+// every model stage within 2e-2 relative, tokens identical wherever the reference's top-1/top-2
+// gap exceeds twice the logit error that tolerance allows (2 · 2e-2 · max|logit|).
+constexpr double kCudaStageTol = 2e-2;
 constexpr double kActionTol = 1e-6;
 constexpr int kImage = 224;
 constexpr int kActionDim = 7;
@@ -203,9 +208,24 @@ absl::StatusOr<GoldenCase> LoadCase(const fs::path& dir, int c, int num_layers, 
   return g;
 }
 
-class GoldenTest : public ::testing::Test {
+// Parameter: the backend under test, "cpu" (the f32 reference backend) or "cuda".
+class GoldenTest : public ::testing::TestWithParam<std::string> {
  protected:
+  bool OnCuda() const { return GetParam() == "cuda"; }
+  double StageTol() const { return OnCuda() ? kCudaStageTol : kStageTol; }
+
   void SetUp() override {
+    if (OnCuda()) {
+      if (CudaDeviceCount() == 0) GTEST_SKIP() << "no CUDA device: the CUDA golden run skips";
+      auto cuda = MakeCudaBackend(0);
+      if (!cuda.ok() && absl::IsUnavailable(cuda.status())) {
+        GTEST_SKIP() << "no CUDA device: " << cuda.status();
+      }
+      ASSERT_TRUE(cuda.ok()) << cuda.status();
+      backend_ = std::move(*cuda);
+    } else {
+      backend_ = MakeCpuBackend();
+    }
     dir_ = GoldenData() / "v2";
     ASSERT_TRUE(fs::exists(dir_ / "model.safetensors.gz"))
         << "golden data absent at " << dir_
@@ -216,7 +236,6 @@ class GoldenTest : public ::testing::Test {
     ASSERT_TRUE(raw.ok()) << raw.status();
     std::ofstream(tmp_ / "model.safetensors", std::ios::binary) << *raw;
     fs::copy_file(dir_ / "config.json", tmp_ / "config.json", fs::copy_options::overwrite_existing);
-    backend_ = MakeCpuBackend();
     auto model = openvla::OpenVlaModel::Create(tmp_.string(), backend_.get());
     ASSERT_TRUE(model.ok()) << model.status();
     model_ = std::move(*model);
@@ -232,8 +251,10 @@ class GoldenTest : public ::testing::Test {
   int Hidden() const { return model_->config().text.hidden_size; }
 
   // Reports and checks one stage.
+  // `tol` < 0: the backend's stage tolerance.
   void Stage(const std::string& label, const std::vector<float>& got,
-             const std::vector<float>& want, double tol = kStageTol) {
+             const std::vector<float>& want, double tol = -1) {
+    if (tol < 0) tol = StageTol();
     ASSERT_EQ(got.size(), want.size()) << label;
     ASSERT_FALSE(want.empty()) << label;
     const double e = RelErr(got, want);
@@ -274,8 +295,12 @@ class GoldenTest : public ::testing::Test {
   // Checks the generated tokens against the reference (stopping at a near-tie flip).
   void CheckTokens(const GoldenCase& g, const std::vector<int>& tokens) {
     ASSERT_EQ(tokens.size(), static_cast<size_t>(kActionDim));
+    double max_logit = 0;
+    for (float v : g.prefill_logits) max_logit = std::max(max_logit, std::fabs(double{v}));
+    const double min_gap = OnCuda() ? 2 * kCudaStageTol * max_logit : 1e-3;
+    std::printf("  tokens compared where the reference gap exceeds %.3e\n", min_gap);
     for (int k = 0; k < kActionDim; ++k) {
-      if (g.gaps[k] > 1e-3) {
+      if (g.gaps[k] > min_gap) {
         EXPECT_EQ(tokens[k], g.tokens[k])
             << "case " << g.index << " token " << k << " (gap " << g.gaps[k] << ")";
       } else if (tokens[k] != g.tokens[k]) {
@@ -300,7 +325,7 @@ class GoldenTest : public ::testing::Test {
   std::map<std::string, double> worst_, allowed_;
 };
 
-TEST_F(GoldenTest, EveryStageOfEveryCaseMatchesTheReference) {
+TEST_P(GoldenTest, EveryStageOfEveryCaseMatchesTheReference) {
   const auto& cfg = model_->config();
   const int L = NumLayers(), d = Hidden();
   const int num_cases = static_cast<int>(index_["cases"].size());
@@ -314,7 +339,7 @@ TEST_F(GoldenTest, EveryStageOfEveryCaseMatchesTheReference) {
     EXPECT_EQ(g.ids, index_["cases"][c]["input_ids"].get<std::vector<int>>());
 
     const std::vector<float> px = Preprocess(g);
-    Stage("pixel_values", px, g.pixel_values);
+    Stage("pixel_values", px, g.pixel_values, kStageTol);  // host preprocessing on both
 
     // Vision, projector and the LLM stages through the dump hook.
     std::map<std::string, std::vector<float>> dumped;
@@ -405,7 +430,7 @@ TEST_F(GoldenTest, EveryStageOfEveryCaseMatchesTheReference) {
 // Several single cases through one batched forward: EncodeImages of B images, one Prefill of B
 // prompts of different lengths, batched decode passes. Each item must equal its single-case
 // reference at the same tolerances.
-TEST_F(GoldenTest, BatchedCasesMatchTheirSingleCaseReferences) {
+TEST_P(GoldenTest, BatchedCasesMatchTheirSingleCaseReferences) {
   const auto& cfg = model_->config();
   const int L = NumLayers(), d = Hidden();
   ASSERT_TRUE(index_.contains("batches") && !index_["batches"].empty())
@@ -429,7 +454,7 @@ TEST_F(GoldenTest, BatchedCasesMatchTheirSingleCaseReferences) {
     std::vector<const std::vector<float>*> pxs;
     for (size_t i = 0; i < B; ++i) {
       px[i] = Preprocess(g[i]);
-      Stage("batch pixel_values", px[i], g[i].pixel_values);
+      Stage("batch pixel_values", px[i], g[i].pixel_values, kStageTol);
       pxs.push_back(&px[i]);
     }
     std::map<std::string, std::vector<float>> dumped;
@@ -505,6 +530,9 @@ TEST_F(GoldenTest, BatchedCasesMatchTheirSingleCaseReferences) {
 
 // The loader's declared tensor table against the reference's full-size openvla-7b manifest
 // (built on the meta device): every name and shape, nothing missing, nothing extra.
+INSTANTIATE_TEST_SUITE_P(Backends, GoldenTest, ::testing::Values("cpu", "cuda"),
+                         [](const ::testing::TestParamInfo<std::string>& p) { return p.param; });
+
 TEST(ManifestTest, TensorTableMatchesTheFullSizeManifest) {
   const fs::path manifest = GoldenData() / "openvla7b_manifest.json";
   ASSERT_TRUE(fs::exists(manifest)) << "manifest absent at " << manifest;
