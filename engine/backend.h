@@ -127,7 +127,12 @@ std::unique_ptr<Backend> MakeCpuBackend();
 // The CUDA backend on device `device_index` (bf16 weights and activations, f32 accumulation).
 // UNAVAILABLE when this build has no CUDA backend or the device cannot be used; the message
 // says which.
-absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index);
+struct CudaBackendOptions {
+  // GEMMs with M <= 8 on the skinny GEMV kernel (false: every GEMM on cuBLASLt; for comparison).
+  bool skinny_gemv = true;
+};
+absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index,
+                                                        const CudaBackendOptions& options = {});
 // "cpu", "cuda", "cuda:N", or "auto" (CUDA device 0 when one is usable, else the CPU).
 // INVALID_ARGUMENT for another spelling; UNAVAILABLE as MakeCudaBackend.
 absl::StatusOr<std::unique_ptr<Backend>> MakeBackendFromSpec(const std::string& spec);

@@ -376,7 +376,8 @@ class CpuBackend final : public Backend {
 std::unique_ptr<Backend> MakeCpuBackend() { return std::make_unique<CpuBackend>(); }
 
 #if !defined(VLA_HAVE_CUDA)
-absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index) {
+absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index,
+                                                        const CudaBackendOptions& options) {
   return absl::UnavailableError("this build has no CUDA backend (configured with VLA_CUDA=OFF or "
                                 "without a CUDA compiler); use --device=cpu");
 }

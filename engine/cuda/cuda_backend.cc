@@ -60,7 +60,8 @@ int AlignmentOf(const void* p) {
 
 class CudaBackend final : public Backend {
  public:
-  static absl::StatusOr<std::unique_ptr<Backend>> Create(int device) {
+  static absl::StatusOr<std::unique_ptr<Backend>> Create(int device,
+                                                          const CudaBackendOptions& options) {
     int count = 0;
     if (cudaGetDeviceCount(&count) != cudaSuccess || count == 0) {
       cudaGetLastError();
@@ -71,6 +72,7 @@ class CudaBackend final : public Backend {
           absl::StrCat("CUDA device ", device, " requested, ", count, " visible"));
     }
     std::unique_ptr<CudaBackend> be(new CudaBackend());
+    be->options_ = options;
     RETURN_IF_ERROR(be->Init(device));
     return std::unique_ptr<Backend>(std::move(be));
   }
@@ -521,7 +523,7 @@ class CudaBackend final : public Backend {
     VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && y.cols() == w.rows());
     if (x.rows() == 0 || y.cols() == 0) return;
     Enter();
-    if (x.rows() <= cuda::kMaxGemvRows &&
+    if (options_.skinny_gemv && x.rows() <= cuda::kMaxGemvRows &&
         cuda::GemvSupports(x.data(), x.stride(), w.data(), w.stride(), x.rows(), x.cols())) {
       Note(cuda::Gemv(x.data(), x.stride(), w.data(), w.stride(),
                       bias.empty() ? nullptr : bias.data(), y.data(), y.stride(), x.rows(),
@@ -629,6 +631,7 @@ class CudaBackend final : public Backend {
   }
 
   std::shared_ptr<DeviceContext> ctx_;
+  CudaBackendOptions options_;
   std::string name_;
   cublasLtHandle_t lt_ = nullptr;
   void* workspace_ = nullptr;
@@ -649,8 +652,9 @@ class CudaBackend final : public Backend {
 
 }  // namespace
 
-absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index) {
-  return CudaBackend::Create(device_index);
+absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index,
+                                                        const CudaBackendOptions& options) {
+  return CudaBackend::Create(device_index, options);
 }
 
 int CudaDeviceCount() {
