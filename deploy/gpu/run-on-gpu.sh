@@ -21,6 +21,7 @@
 #
 # Environment knobs: BUDGET (default 540 s for the whole script), BENCH_STEPS (10),
 # BENCH_BATCHES (1,8,16,32), BENCH_REUSE (none,infoentropy), ANCHOR_BATCHES (1,8,16,32),
+# SERVER_DEVICE (cuda; cpu for a dry run without a GPU),
 # SKIP (space-separated step names to skip, e.g. "anchor sanitizer").
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
@@ -207,7 +208,9 @@ run_step anchor $((ANCHOR_LEFT + 60)) anchor "$ANCHOR_LEFT"
 # --- one gRPC episode on the GPU ---------------------------------------------------------------
 episode() {
   local ready="$WORK/ready.json" pid addr i
-  vrun "$BIN/vla-server" --device=cuda --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 \
+  # A simple command (not the vrun function) so that $! is the server itself.
+  LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$BIN/vla-server" \
+    --device="${SERVER_DEVICE:-cuda}" --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 \
     --ready_file="$ready" >"$WORK/server.log" 2>&1 &
   pid=$!
   for i in $(seq 1 120); do
@@ -223,18 +226,18 @@ episode() {
   echo "server ready on $addr (metrics $maddr)"
   vrun "$BIN/vla-client" --server="$addr" info
   vrun "$BIN/vla-client" --server="$addr" episode --json --steps=12 --frames=synthetic \
-    --instruction="pick up the black bowl" >"$OUT/episode.json"
+    --instruction="pick up the black bowl" --unnorm_key=bridge_orig >"$OUT/episode.json"
   local rc=$?
   vrun "$BIN/vla-client" --server="$addr" episode --steps=12 --frames=synthetic \
-    --instruction="pick up the black bowl" --policy=none | tail -n 20
+    --instruction="pick up the black bowl" --unnorm_key=bridge_orig --policy=none | tail -n 20
   echo "--- metrics (vla_step_duration_seconds, reuse)"
   python3 - "$maddr" <<'PY' 2>&1 | grep -E '^vla_(step_duration_seconds_(sum|count)|reuse_ratio_(sum|count)|tokens_|sessions_total|prefill_flops)' | head -n 60
 import sys, urllib.request
 print(urllib.request.urlopen("http://%s/metrics" % sys.argv[1], timeout=5).read().decode())
 PY
   kill -INT "$pid" 2>/dev/null
-  for i in $(seq 1 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
-  kill -9 "$pid" 2>/dev/null
+  for _ in $(seq 1 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
+  kill -9 "$pid" 2>/dev/null && echo "server did not stop on SIGINT within 10 s: killed"
   echo "--- server log"; tail -n 40 "$WORK/server.log"
   return $rc
 }
