@@ -207,13 +207,13 @@ run_step anchor $((ANCHOR_LEFT + 60)) anchor "$ANCHOR_LEFT"
 
 # --- one gRPC episode on the GPU ---------------------------------------------------------------
 episode() {
-  local ready="$WORK/ready.json" pid addr i
+  local ready="$WORK/ready.json" pid addr
   # A simple command (not the vrun function) so that $! is the server itself.
   LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$BIN/vla-server" \
     --device="${SERVER_DEVICE:-cuda}" --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 \
     --ready_file="$ready" >"$WORK/server.log" 2>&1 &
   pid=$!
-  for i in $(seq 1 120); do
+  for _ in $(seq 1 120); do
     [[ -f "$ready" ]] && break
     kill -0 "$pid" 2>/dev/null || break
     sleep 0.5
