@@ -37,8 +37,9 @@ foreach(src ${VLA_TOOL_SRCS})
   get_filename_component(stem ${src} NAME_WE)
   string(REPLACE "_" "-" exe "vla-${stem}")
   add_executable(${exe} ${src})
-  target_link_libraries(${exe} PRIVATE vla_engine absl::flags absl::flags_parse
+  target_link_libraries(${exe} PRIVATE vla_engine vla_selection absl::flags absl::flags_parse
                         PkgConfig::SENTENCEPIECE nlohmann_json::nlohmann_json)
+  target_compile_definitions(${exe} PRIVATE VLA_TOOLS_HAVE_SELECTION=1)
   if(TARGET vla_tools_lib)
     target_link_libraries(${exe} PRIVATE vla_tools_lib)
   endif()

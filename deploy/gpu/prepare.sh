@@ -16,6 +16,20 @@
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
+# What is built: the committed HEAD, checked out in a worktree of its own (SRC), so that
+# uncommitted work in this checkout never travels in a binary; FROM_HEAD=0 builds the checkout.
+FROM_HEAD=${FROM_HEAD:-1}
+SRC="$ROOT"
+if [[ "$FROM_HEAD" == 1 ]]; then
+  SRC=/tmp/vla-gpu-src
+  if [[ ! -e "$SRC/.git" ]]; then
+    git worktree prune
+    git worktree add --detach "$SRC" HEAD >/dev/null
+  else
+    git -C "$SRC" checkout -q --detach "$(git rev-parse HEAD)"
+  fi
+  echo "prepare.sh: building commit $(git rev-parse --short HEAD) from $SRC" >&2
+fi
 JOBS=${JOBS:-2}
 CUDA_ARCHS=${CUDA_ARCHS:-"90a-real;90-virtual"}
 BUILD_DIR=${BUILD_DIR:-build-gpu}
@@ -86,31 +100,22 @@ build_opencv() {
 
 # --- 2. build-gpu/ ------------------------------------------------------------------------------
 configure_and_build() {
-  local extra=()
-  # vla-bench's --reuse=infoentropy needs vla_selection linked into the tools; until
-  # engine/CMakeLists.txt does that (it then defines VLA_TOOLS_HAVE_SELECTION itself), link it
-  # from here: the define for every C++ file (only bench.cc reads it) and the archive at the end
-  # of every link line (an archive member is taken only where a symbol is missing).
-  if ! grep -q VLA_TOOLS_HAVE_SELECTION engine/CMakeLists.txt; then
-    say "engine/CMakeLists.txt does not link vla_selection into the tools: linking it from here"
-    extra+=(-DCMAKE_CXX_FLAGS=-DVLA_TOOLS_HAVE_SELECTION=1
-            "-DCMAKE_CXX_STANDARD_LIBRARIES=$BUILD/selection/libvla_selection.a")
-  fi
   wait_for_other_builds
   local ocvlib="$OCV/lib"
-  cmake -S . -B "$BUILD" -G Ninja -DCMAKE_BUILD_TYPE=Release -DVLA_CUDA=ON \
+  if [[ -f "$BUILD/CMakeCache.txt" ]] && ! grep -q "^CMAKE_HOME_DIRECTORY:INTERNAL=$SRC\$" "$BUILD/CMakeCache.txt"; then
+    say "build-gpu was configured from another source tree: starting it afresh"
+    rm -rf "$BUILD"
+  fi
+  cmake -S "$SRC" -B "$BUILD" -G Ninja -DCMAKE_BUILD_TYPE=Release -DVLA_CUDA=ON \
     "-DCMAKE_CUDA_ARCHITECTURES=$CUDA_ARCHS" \
     -DOPENCV_INCLUDE_DIR="$OCV/include/opencv4" \
     -DOPENCV_core_LIB="$ocvlib/libopencv_core.so" \
     -DOPENCV_imgproc_LIB="$ocvlib/libopencv_imgproc.so" \
     -DOPENCV_imgcodecs_LIB="$ocvlib/libopencv_imgcodecs.so" \
     -DOPENCV_videoio_LIB="$ocvlib/libopencv_videoio.so" \
-    "${extra[@]}" >"$DEPS/build-gpu-configure.log" || {
+    >"$DEPS/build-gpu-configure.log" || {
       tail -n 40 "$DEPS/build-gpu-configure.log" >&2; return 1; }
   local t0=$SECONDS
-  if [[ ${#extra[@]} -gt 0 ]]; then
-    cmake --build "$BUILD" -j "$JOBS" --target vla_selection
-  fi
   cmake --build "$BUILD" -j "$JOBS"
   say "build-gpu built in $((SECONDS - t0)) s"
 }
@@ -170,10 +175,10 @@ stage() {
   [[ -d "$BUILD/testdata" ]] && cp -r "$BUILD/testdata" "$tmp/$BUILD_DIR/"
   {
     echo "built: $(date -u +%Y-%m-%dT%H:%M:%SZ) on $(hostname) ($(. /etc/os-release; echo "$PRETTY_NAME"), $(ldd --version | head -1))"
-    echo "commit: $(git rev-parse HEAD) $(git diff --quiet HEAD -- . ':!.gpu-stage' && echo clean || echo '+ uncommitted changes')"
+    echo "commit: $(git -C "$SRC" rev-parse HEAD) $(git -C "$SRC" diff --quiet HEAD && echo clean || echo '+ uncommitted changes')"
     echo "nvcc: $(/usr/local/cuda/bin/nvcc --version | tail -1)"
     echo "cuda archs: $CUDA_ARCHS"
-    echo "source dir compiled in: $ROOT"
+    echo "source dir compiled in: $SRC"
     echo "probe: $([[ -f "$probe" ]] && echo "$probe (SKIP_PRESENT=$SKIP_PRESENT)" || echo "none")"
     echo "carried libraries: $carried (skipped as present there: $skipped_probe)"
   } >"$tmp/manifest.txt"

@@ -175,6 +175,9 @@ export -f gtest
 # --- tests (normally) ------------------------------------------------------------------------
 run_step ops 90 gtest ops vla_ops_tests
 run_step golden 90 gtest golden vla_golden_tests
+kernels() { vrun "$BIN/vla-kernel-bench" --device=cuda --iters=20 --json="$OUT/kernels.json"; }
+export -f kernels
+run_step kernels 60 kernels
 
 # --- benchmarks -----------------------------------------------------------------------------
 bench() {

@@ -599,44 +599,58 @@ struct OpenVlaModel::Impl {
     return logits;
   }
 
+  // One decode pass over every item's input tokens (one row each; an item with several tokens
+  // is the multi-token verify pass, its rows causal among themselves through the cache).
   absl::Status Decode(std::span<DecodeItem> items) {
     const auto& t = cfg.text;
     const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
-    const int64_t B = static_cast<int64_t>(items.size());
-    std::vector<int32_t> ids(B), pos(B);
-    for (int64_t i = 0; i < B; ++i) {
+    std::vector<int32_t> ids, pos, row_item;
+    for (size_t i = 0; i < items.size(); ++i) {
       const auto& it = items[i];
-      if (it.kv == nullptr || it.position < 0 || it.position >= it.kv->capacity()) {
+      const int n = it.num_inputs();
+      if (it.kv == nullptr || it.position < 0 || it.position + n > it.kv->capacity()) {
         return absl::InvalidArgumentError("decode position outside the KV cache");
       }
-      if (it.token < 0 || it.token >= t.vocab_size) {
-        return absl::InvalidArgumentError(absl::StrCat("token id ", it.token, " outside the vocabulary"));
+      for (int j = 0; j < n; ++j) {
+        const int token = it.input(j);
+        if (token < 0 || token >= t.vocab_size) {
+          return absl::InvalidArgumentError(absl::StrCat("token id ", token, " outside the vocabulary"));
+        }
+        ids.push_back(token);
+        pos.push_back(it.position + j);
+        row_item.push_back(static_cast<int32_t>(i));
       }
-      ids[i] = it.token;
-      pos[i] = it.position;
     }
-    ASSIGN_OR_RETURN(Tensor x, Alloc(B, d));
+    const int64_t R = static_cast<int64_t>(ids.size());
+    ASSIGN_OR_RETURN(Tensor x, Alloc(R, d));
     be->EmbedRows(embed, ids, x);
     const int64_t m = t.intermediate_size;
-    ASSIGN_OR_RETURN(Tensor h, Alloc(B, d));
-    ASSIGN_OR_RETURN(Tensor qkv, Alloc(B, d + 2 * kvd));
-    ASSIGN_OR_RETURN(Tensor attn, Alloc(B, d));
-    ASSIGN_OR_RETURN(Tensor gu, Alloc(B, 2 * m));
-    ASSIGN_OR_RETURN(Tensor g, Alloc(B, m));
+    ASSIGN_OR_RETURN(Tensor h, Alloc(R, d));
+    ASSIGN_OR_RETURN(Tensor qkv, Alloc(R, d + 2 * kvd));
+    ASSIGN_OR_RETURN(Tensor attn, Alloc(R, d));
+    ASSIGN_OR_RETURN(Tensor gu, Alloc(R, 2 * m));
+    ASSIGN_OR_RETURN(Tensor g, Alloc(R, m));
     const Tensor q = qkv.ColSlice(0, d), k = qkv.ColSlice(d, d + kvd),
                  v = qkv.ColSlice(d + kvd, d + 2 * kvd);
     AttentionShape as{t.num_attention_heads, t.num_key_value_heads, t.head_dim(),
                       1.0f / std::sqrt(static_cast<float>(t.head_dim())), true};
-    std::vector<std::vector<uint8_t>> visible(B);
-    std::vector<DecodeSession> sessions(B);
+    // Per item: the key mask over its last row's range; row r sees its prefix [0, pos[r]].
+    std::vector<std::vector<uint8_t>> visible(items.size());
+    std::vector<DecodeSession> sessions(R);
     for (int l = 0; l < t.num_hidden_layers; ++l) {
       const LlamaLayer& ly = layers[l];
       be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
       be->MatMul(h, ly.wqkv, Tensor(), qkv);
       be->Rope(qkv.ColSlice(0, d + kvd), pos, t.head_dim(), t.rope_theta);  // Q and K heads
-      for (int64_t i = 0; i < B; ++i) {
-        visible[i] = VisibleKeys(items[i].plan, l, pos[i] + 1);
-        sessions[i] = DecodeSession{items[i].kv->k(l), items[i].kv->v(l), pos[i], visible[i]};
+      for (size_t i = 0; i < items.size(); ++i) {
+        visible[i] = VisibleKeys(items[i].plan, l, items[i].position + items[i].num_inputs());
+      }
+      for (int64_t r = 0; r < R; ++r) {
+        const DecodeItem& it = items[row_item[r]];
+        const std::vector<uint8_t>& vis = visible[row_item[r]];
+        sessions[r] = DecodeSession{
+            it.kv->k(l), it.kv->v(l), pos[r],
+            vis.empty() ? std::span<const uint8_t>() : std::span<const uint8_t>(vis.data(), pos[r] + 1)};
       }
       be->DecodeAttention(q, k, v, sessions, as, attn);
       be->MatMulAdd(attn, ly.wo, x);
@@ -645,8 +659,8 @@ struct OpenVlaModel::Impl {
       be->SiluMul(gu.ColSlice(0, m), gu.ColSlice(m, 2 * m), g);
       be->MatMulAdd(g, ly.down, x);
     }
-    std::vector<int32_t> all(B);
-    for (int64_t i = 0; i < B; ++i) all[i] = static_cast<int32_t>(i);
+    std::vector<int32_t> all(R);
+    for (int64_t r = 0; r < R; ++r) all[r] = static_cast<int32_t>(r);
     ASSIGN_OR_RETURN(Tensor logits, Logits(x, all));
     ASSIGN_OR_RETURN(std::vector<int32_t> next, be->ArgmaxRows(logits, false));
     bool any_logits = false;
@@ -656,11 +670,16 @@ struct OpenVlaModel::Impl {
       host.resize(logits.numel());
       RETURN_IF_ERROR(be->Download(logits, host));
     }
-    for (int64_t i = 0; i < B; ++i) {
-      items[i].next_token = next[i];
-      if (items[i].want_logits) {
-        items[i].logits.assign(host.begin() + i * t.vocab_size, host.begin() + (i + 1) * t.vocab_size);
+    int64_t r = 0;
+    for (auto& it : items) {
+      const int n = it.num_inputs();
+      it.next_tokens.assign(next.begin() + r, next.begin() + r + n);
+      it.next_token = it.next_tokens.back();
+      const int64_t last = r + n - 1;
+      if (it.want_logits) {
+        it.logits.assign(host.begin() + last * t.vocab_size, host.begin() + (last + 1) * t.vocab_size);
       }
+      r += n;
     }
     return absl::OkStatus();
   }

@@ -42,15 +42,22 @@ struct PrefillItem {
 
 struct DecodeItem {
   kv_cache::KvCache* kv = nullptr;
-  int token = 0;     // input token
-  int position = 0;  // its absolute position (prompt length + k)
+  int token = 0;     // input token (when `tokens` is empty)
+  int position = 0;  // absolute position of the (first) input token (prompt length + k)
+  // Several input tokens fed in one pass at positions position, position + 1, ... (causal among
+  // themselves): the multi-token verify pass. Empty: the single `token`.
+  std::vector<int> tokens;
   bool want_logits = false;
   // The step's plan: visual tokens it dropped stay hidden from this pass's queries at the
   // layers they were dropped from (null: every key visible).
   const ReusePlan* plan = nullptr;
   // Outputs.
-  int next_token = -1;
-  std::vector<float> logits;  // filled when want_logits
+  int next_token = -1;           // argmax after the last input token (lowest id on ties)
+  std::vector<int> next_tokens;  // argmax after each input token, in order
+  std::vector<float> logits;     // after the last input token, when want_logits
+
+  int num_inputs() const { return tokens.empty() ? 1 : static_cast<int>(tokens.size()); }
+  int input(int j) const { return tokens.empty() ? token : tokens[j]; }
 };
 
 // Analytic FLOPs of one prefill (multiply-add = 2 FLOPs): per layer l with n_l computed rows,
