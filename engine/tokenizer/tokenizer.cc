@@ -8,6 +8,7 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "engine/core/status_macros.h"
+#include "engine/tokenizer/unicode_lower.h"
 
 namespace vla::tokenizer {
 namespace {
@@ -86,6 +87,14 @@ size_t Utf8Len(unsigned char c) {
   if ((c >> 4) == 0xE) return 3;
   if ((c >> 3) == 0x1E) return 4;
   return 1;  // invalid lead byte: one byte (it falls back to a byte piece)
+}
+
+// absl::StripAsciiWhitespace on a std::string_view (Debian's absl::string_view is its own type).
+std::string_view TrimAsciiWhitespace(std::string_view s) {
+  const auto space = [](char c) { return absl::ascii_isspace(static_cast<unsigned char>(c)); };
+  while (!s.empty() && space(s.front())) s.remove_prefix(1);
+  while (!s.empty() && space(s.back())) s.remove_suffix(1);
+  return s;
 }
 
 }  // namespace
@@ -297,13 +306,19 @@ int Tokenizer::PieceToId(std::string_view piece) const {
 }
 
 std::string OpenVlaPromptText(std::string_view instruction) {
-  std::string lowered = absl::AsciiStrToLower(absl::StripAsciiWhitespace(std::string(instruction)));
-  return absl::StrCat("In: What action should the robot take to ", lowered, "?\nOut:");
+  return absl::StrCat("In: What action should the robot take to ",
+                      PythonLowerBytes(TrimAsciiWhitespace(instruction)), "?\nOut:");
 }
 
 absl::StatusOr<std::vector<int>> Tokenizer::OpenVlaPromptIds(std::string_view instruction) const {
-  if (absl::StripAsciiWhitespace(std::string(instruction)).empty()) {
+  if (TrimAsciiWhitespace(instruction).empty()) {
     return absl::InvalidArgumentError("instruction is empty");
+  }
+  if (const size_t bad = FindInvalidUtf8(instruction); bad != std::string_view::npos) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("instruction is not valid UTF-8 (byte ", bad, " of ", instruction.size(),
+                     ": 0x", absl::Hex(static_cast<unsigned char>(instruction[bad]),
+                                       absl::kZeroPad2), ")"));
   }
   ASSIGN_OR_RETURN(std::vector<int> text, Encode(OpenVlaPromptText(instruction)));
   if (space_piece_id_ < 0) {

@@ -31,9 +31,10 @@ class Tokenizer {
   int vocab_size() const { return static_cast<int>(pieces_.size()); }
   int bos_id() const { return bos_id_; }
 
-  // OpenVLA prompt ids: BOS + "In: What action should the robot take to {lower(instruction)}?\n
-  // Out:" + the id of "▁" (29871 in Llama-2) unless it is already last. Fails on an empty
-  // (or whitespace-only) instruction.
+  // OpenVLA prompt ids: BOS + OpenVlaPromptText(instruction) encoded + the id of "▁" (29871 in
+  // Llama-2) unless it is already last. InvalidArgument on an empty (or ASCII-whitespace-only)
+  // instruction and on one that is not well-formed UTF-8 (the reference's Python str cannot
+  // hold it, so there is no lower-case to match).
   absl::StatusOr<std::vector<int>> OpenVlaPromptIds(std::string_view instruction) const;
 
  private:
@@ -58,7 +59,15 @@ class Tokenizer {
   int space_piece_id_ = -1;
 };
 
-// The prompt text for an instruction (lower-cased, surrounding whitespace trimmed).
+// The prompt text for an instruction: "In: What action should the robot take to {instruction}?
+// \nOut:" with the instruction
+//  * trimmed of surrounding ASCII whitespace (" \t\n\v\f\r"). The reference does NOT trim
+//    (openvla-spec.md §5: the harnesses format `instruction.lower()` as is), so this is a known
+//    deviation for instructions that start or end with whitespace, kept as the engine's existing
+//    behaviour. Non-ASCII whitespace (U+00A0, U+3000, ...) is never trimmed.
+//  * lower-cased exactly as Python 3's str.lower() (PythonLowerBytes in unicode_lower.h: full
+//    Unicode case mapping, "İ" → "i̇", final sigma). Bytes that are not well-formed UTF-8 are kept
+//    as they are (OpenVlaPromptIds rejects such instructions).
 std::string OpenVlaPromptText(std::string_view instruction);
 
 }  // namespace vla::tokenizer

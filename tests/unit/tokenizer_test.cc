@@ -132,6 +132,56 @@ TEST_F(TinyTokenizerTest, PromptLowercasesAndTrimsTheInstruction) {
             "In: What action should the robot take to open the drawer?\nOut:");
 }
 
+// The reference lower-cases with Python's str.lower(); the expected prompts are Python's output.
+TEST_F(TinyTokenizerTest, PromptLowercasesNonAsciiAsPython) {
+  struct Case {
+    const char* instruction;
+    const char* lower;  // instruction.lower() in Python 3.11
+  };
+  const Case cases[] = {
+      {"Put the CRÈME BRÛLÉE on the ΠΙΆΤΟ", "put the crème brûlée on the πιάτο"},
+      {"ΒΆΛΕ ΤΟ ΠΟΤΉΡΙ ΣΤΟ ΝΕΡΟΧΎΤΗ", "βάλε το ποτήρι στο νεροχύτη"},
+      {"ΟΔΥΣΣΕΥΣ, ΣΤΟ ΣΠΊΤΙ.", "οδυσσευς, στο σπίτι."},  // final sigma before "," only
+      {"İSTANBUL'DA", "i\xCC\x87stanbul'da"},            // U+0130 → "i" U+0307
+      {"Open the DRAWER of the ÉTAGÈRE, ÜBER-Schrank, ΩΜΕΓΑ and ДОМ",
+       "open the drawer of the étagère, über-schrank, ωμεγα and дом"},
+  };
+  for (const Case& c : cases) {
+    const std::string want =
+        std::string("In: What action should the robot take to ") + c.lower + "?\nOut:";
+    EXPECT_EQ(OpenVlaPromptText(c.instruction), want);
+    auto ids = tok_->OpenVlaPromptIds(c.instruction);
+    auto lower_ids = tok_->OpenVlaPromptIds(c.lower);
+    ASSERT_TRUE(ids.ok()) << ids.status();
+    ASSERT_TRUE(lower_ids.ok()) << lower_ids.status();
+    EXPECT_EQ(*ids, *lower_ids) << c.instruction;
+    auto body = tok_->Encode(want);
+    ASSERT_TRUE(body.ok());
+    EXPECT_EQ(std::vector<int>(ids->begin() + 1, ids->end() - 1), *body) << c.instruction;
+    EXPECT_EQ(tok_->Decode(*ids), want + " ");
+  }
+}
+
+// Only ASCII whitespace is trimmed (the reference trims nothing; see OpenVlaPromptText).
+TEST_F(TinyTokenizerTest, PromptKeepsNonAsciiWhitespace) {
+  EXPECT_EQ(OpenVlaPromptText("\xC2\xA0Open\xE3\x80\x80"),
+            "In: What action should the robot take to \xC2\xA0open\xE3\x80\x80?\nOut:");
+  EXPECT_TRUE(tok_->OpenVlaPromptIds("\xC2\xA0").ok());  // U+00A0 alone is not "empty"
+}
+
+TEST_F(TinyTokenizerTest, InvalidUtf8InstructionIsAnError) {
+  for (const std::string s : {std::string("pick up the \xFF bowl"), std::string("CR\xC3"),
+                              std::string("\xED\xA0\x80"), std::string("\xC0\xAF")}) {
+    auto ids = tok_->OpenVlaPromptIds(s);
+    ASSERT_FALSE(ids.ok());
+    EXPECT_EQ(ids.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(ids.status().message().find("UTF-8"), std::string::npos) << ids.status();
+  }
+  // The text-only builder keeps the bad bytes and lower-cases the rest.
+  EXPECT_EQ(OpenVlaPromptText("PICK \xFF ΑΣ"),
+            "In: What action should the robot take to pick \xFF ας?\nOut:");
+}
+
 TEST_F(TinyTokenizerTest, EmptyInstructionIsAnError) {
   for (const char* s : {"", " ", "\t\n  "}) {
     auto ids = tok_->OpenVlaPromptIds(s);
