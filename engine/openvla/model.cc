@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <set>
 
 #include "absl/strings/str_cat.h"
@@ -335,8 +336,14 @@ struct OpenVlaModel::Impl {
         return absl::InvalidArgumentError(absl::StrCat("token id ", id, " outside the vocabulary"));
       }
     }
-    if (it.kv->capacity() < PromptLength(static_cast<int>(it.text_ids.size()))) {
-      return absl::InvalidArgumentError("KV cache shorter than the prompt");
+    if (it.kv->capacity() <
+        PromptLength(static_cast<int>(it.text_ids.size())) + static_cast<int>(it.draft.size())) {
+      return absl::InvalidArgumentError("KV cache shorter than the prompt and its draft");
+    }
+    for (int id : it.draft) {
+      if (id < 0 || id >= t.vocab_size) {
+        return absl::InvalidArgumentError(absl::StrCat("draft token id ", id, " outside the vocabulary"));
+      }
     }
     if (it.kv->num_layers() != t.num_hidden_layers) {
       return absl::InvalidArgumentError("KV cache has the wrong layer count");
@@ -369,15 +376,16 @@ struct OpenVlaModel::Impl {
     const int L = t.num_hidden_layers;
     for (const auto& it : items) RETURN_IF_ERROR(ValidateItem(it));
 
-    // Assemble [BOS | 256 visual | text] of every item and the row table.
+    // Assemble [BOS | 256 visual | text | draft] of every item and the row table.
     std::vector<Row> rows;
-    std::vector<int> prompt_len(items.size());
+    std::vector<int> prompt_len(items.size()), total_len(items.size());
     for (size_t i = 0; i < items.size(); ++i) {
       const int n = PromptLength(static_cast<int>(items[i].text_ids.size()));
       prompt_len[i] = n;
+      total_len[i] = n + static_cast<int>(items[i].draft.size());
       const ReusePlan* plan = items[i].plan;
       const bool has_plan = plan != nullptr && !plan->empty();
-      for (int p = 0; p < n; ++p) {
+      for (int p = 0; p < total_len[i]; ++p) {
         Row r{static_cast<int>(i), p, kNeverStops, false};
         if (has_plan && p >= 1 && p <= kNumVisualTokens) {
           r.stop = plan->stop_layer[p - 1];
@@ -398,7 +406,11 @@ struct OpenVlaModel::Impl {
         if (!text.empty()) {
           be->EmbedRows(embed, text, x.RowSlice(off + 1 + kNumVisualTokens, off + prompt_len[i]));
         }
-        off += prompt_len[i];
+        if (!items[i].draft.empty()) {
+          std::vector<int32_t> draft(items[i].draft.begin(), items[i].draft.end());
+          be->EmbedRows(embed, draft, x.RowSlice(off + prompt_len[i], off + total_len[i]));
+        }
+        off += total_len[i];
       }
     }
     Dump("llm.inputs_embeds", x);
@@ -464,7 +476,7 @@ struct OpenVlaModel::Impl {
         int64_t end = begin;
         while (end < M && rows[end].item == i) ++end;
         PrefillItem& it = items[i];
-        const int n = prompt_len[i];
+        const int n = total_len[i];
         std::span<const int32_t> ipos(pos.data() + begin, end - begin);
         Tensor kc = it.kv->k(l).RowSlice(0, n), vc = it.kv->v(l).RowSlice(0, n);
         be->ScatterRows(k.RowSlice(begin, end), ipos, kc);
@@ -476,9 +488,12 @@ struct OpenVlaModel::Impl {
           for (int j = 0; j <= pos[r]; ++j) vis += visible.empty() || visible[j];
           attn_pairs[i][l] += vis;
         }
-        if (it.capture != nullptr) {
-          RETURN_IF_ERROR(
-              CaptureStats(it, l, q.RowSlice(begin, end), ipos, kc, visible, as, n, acc[i]));
+        if (it.capture != nullptr) {  // over the prompt only: draft rows are no statistics
+          const int np = prompt_len[i];
+          const std::vector<uint8_t> vis_prompt =
+              visible.empty() ? visible : std::vector<uint8_t>(visible.begin(), visible.begin() + np);
+          RETURN_IF_ERROR(CaptureStats(it, l, q.RowSlice(begin, end), ipos, kc.RowSlice(0, np),
+                                       vis_prompt, as, np, acc[i]));
         }
         begin = end;
       }
@@ -497,23 +512,29 @@ struct OpenVlaModel::Impl {
       if (items[i].capture != nullptr) RETURN_IF_ERROR(FinishStats(acc[i], L, items[i].stats));
     }
 
-    // Last prompt row of every item → logits.
-    std::vector<int32_t> last;
+    // Logits of every item's last prompt row and of its draft rows (text and draft rows are
+    // computed in every layer, so they are all still in `rows`, in position order).
+    std::vector<int32_t> out_rows;
+    std::vector<size_t> first_out(items.size());
     for (size_t i = 0; i < items.size(); ++i) {
-      int found = -1;
+      first_out[i] = out_rows.size();
       for (size_t r = 0; r < rows.size(); ++r) {
-        if (rows[r].item == static_cast<int>(i) && rows[r].pos == prompt_len[i] - 1) found = static_cast<int>(r);
+        if (rows[r].item == static_cast<int>(i) && rows[r].pos >= prompt_len[i] - 1) {
+          out_rows.push_back(static_cast<int32_t>(r));
+        }
       }
-      VLA_CHECK(found >= 0);
-      last.push_back(found);
+      VLA_CHECK(out_rows.size() - first_out[i] == items[i].draft.size() + 1);
     }
-    ASSIGN_OR_RETURN(Tensor logits, Logits(x, last));
+    ASSIGN_OR_RETURN(Tensor logits, Logits(x, out_rows));
     ASSIGN_OR_RETURN(std::vector<int32_t> next, be->ArgmaxRows(logits, /*round_bf16=*/false));
     std::vector<float> host(logits.numel());
     RETURN_IF_ERROR(be->Download(logits, host));
     for (size_t i = 0; i < items.size(); ++i) {
-      items[i].next_token = next[i];
-      items[i].last_logits.assign(host.begin() + i * t.vocab_size, host.begin() + (i + 1) * t.vocab_size);
+      const size_t f = first_out[i];
+      items[i].next_token = next[f];
+      items[i].draft_next_tokens.assign(next.begin() + f + 1,
+                                        next.begin() + f + 1 + items[i].draft.size());
+      items[i].last_logits.assign(host.begin() + f * t.vocab_size, host.begin() + (f + 1) * t.vocab_size);
       items[i].flops = PrefillFlops(t, items[i].tokens_per_layer, attn_pairs[i]);
     }
     return absl::OkStatus();
@@ -539,7 +560,7 @@ struct OpenVlaModel::Impl {
     const int text_start = 1 + kNumVisualTokens;
     std::vector<int32_t> trow_idx, tpos;
     for (size_t r = 0; r < ipos.size(); ++r) {
-      if (ipos[r] >= text_start) {
+      if (ipos[r] >= text_start && ipos[r] < n) {  // text rows, not draft rows
         trow_idx.push_back(static_cast<int32_t>(r));
         tpos.push_back(ipos[r]);
       }
@@ -769,6 +790,82 @@ absl::Status OpenVlaModel::GreedyDecode(std::span<DecodeItem> items, int num_tok
     }
   }
   return absl::OkStatus();
+}
+
+int AcceptDraft(std::span<const int> fed, std::span<const int> pred, int num_tokens,
+                int relaxed_bins, std::vector<int>* known) {
+  VLA_CHECK(fed.size() == pred.size() && !fed.empty());
+  int from_guesses = 0;
+  if (static_cast<int>(known->size()) >= num_tokens) return 0;
+  known->push_back(pred[0]);
+  for (size_t k = 1; k < fed.size() && static_cast<int>(known->size()) < num_tokens; ++k) {
+    const int guess = fed[k], truth = known->back();
+    if (guess != truth) {
+      if (relaxed_bins < 0 || std::abs(guess - truth) > relaxed_bins) break;
+      known->back() = guess;  // relaxed: keep the drafted neighbour; pred[k] is conditioned on it
+    }
+    known->push_back(pred[k]);
+    ++from_guesses;
+  }
+  return from_guesses;
+}
+
+absl::Status OpenVlaModel::VerifyDecode(std::span<DecodeItem> items, int num_tokens,
+                                        std::span<const DraftOptions> options,
+                                        std::vector<std::vector<int>>* drafts,
+                                        std::vector<std::vector<int>>* tokens,
+                                        std::vector<int>* passes, std::vector<int>* accepted) {
+  const size_t B = items.size();
+  if (options.size() != B || drafts->size() != B || tokens->size() != B) {
+    return absl::InvalidArgumentError("VerifyDecode: one option, draft and token list per item");
+  }
+  passes->assign(B, 0);
+  accepted->assign(B, 0);
+  std::vector<int> prompt_end(B);
+  for (size_t i = 0; i < B; ++i) {
+    if ((*tokens)[i].empty()) return absl::InvalidArgumentError("VerifyDecode: no known token");
+    prompt_end[i] = items[i].position;
+    auto& d = (*drafts)[i];
+    if (static_cast<int>(d.size()) != num_tokens) d.assign(num_tokens, (*tokens)[i].back());
+  }
+  while (true) {
+    std::vector<size_t> active;
+    for (size_t i = 0; i < B; ++i) {
+      if (static_cast<int>((*tokens)[i].size()) < num_tokens) active.push_back(i);
+    }
+    if (active.empty()) return absl::OkStatus();
+    std::vector<DecodeItem> pass(active.size());
+    for (size_t a = 0; a < active.size(); ++a) {
+      const size_t i = active[a];
+      const auto& known = (*tokens)[i];
+      const int c = static_cast<int>(known.size());
+      DecodeItem& it = pass[a];
+      it.kv = items[i].kv;
+      it.plan = items[i].plan;
+      it.position = prompt_end[i] + c - 1;
+      it.tokens = {known.back()};
+      if (options[i].speculate) {
+        for (int j = c; j + 1 < num_tokens; ++j) it.tokens.push_back((*drafts)[i][j]);
+      }
+    }
+    RETURN_IF_ERROR(impl_->Decode(pass));
+    for (size_t a = 0; a < active.size(); ++a) {
+      const size_t i = active[a];
+      auto& known = (*tokens)[i];
+      const int c = static_cast<int>(known.size());
+      (*accepted)[i] += AcceptDraft(pass[a].tokens, pass[a].next_tokens, num_tokens,
+                                    options[i].relaxed_bins, &known);
+      (*passes)[i]++;
+      // Jacobi: predictions past the accepted prefix are the next pass's guesses.
+      for (size_t k = 0; k < pass[a].next_tokens.size(); ++k) {
+        const int idx = c + static_cast<int>(k);
+        if (idx >= static_cast<int>(known.size()) && idx < num_tokens) {
+          (*drafts)[i][idx] = pass[a].next_tokens[k];
+        }
+      }
+      items[i].next_token = known.back();
+    }
+  }
 }
 
 }  // namespace vla::openvla

@@ -31,10 +31,14 @@ struct PrefillItem {
   std::span<const int> text_ids;  // prompt ids, BOS first (the image goes after BOS)
   const ReusePlan* plan = nullptr;          // null or empty: full prefill
   const AttentionCapture* capture = nullptr;  // null: no statistics
+  // Draft tokens fed right after the prompt (positions PromptLength, PromptLength + 1, ...;
+  // causal, always computed): multi-token verification riding along in the prefill.
+  std::span<const int> draft;
 
   // Outputs.
   std::vector<float> last_logits;  // [vocab] at the last prompt position
   int next_token = -1;             // argmax of last_logits (lowest id on ties)
+  std::vector<int> draft_next_tokens;  // argmax after each draft token
   AttentionStats stats;
   std::vector<int> tokens_per_layer;  // prompt rows computed in each layer
   double flops = 0;                   // FLOPs of this prefill as computed (see PrefillFlops)
@@ -66,6 +70,22 @@ struct DecodeItem {
 // plus the final norm-free lm_head of the last row: 2·d·vocab.
 double PrefillFlops(const checkpoint::LlamaConfig& c, std::span<const int> rows_per_layer,
                     std::span<const double> attn_pairs_per_layer);
+
+// Per item of VerifyDecode: how drafted tokens are used.
+struct DraftOptions {
+  bool speculate = false;  // false: one token per pass (plain greedy decoding)
+  // < 0: exact acceptance (lossless). d >= 0: a drafted token within ±d ids of the argmax is
+  // kept as drafted (Spec-VLA's relaxed acceptance over neighbouring action bins; lossy).
+  int relaxed_bins = -1;
+};
+
+// Accepts drafted tokens: `fed` were one pass's inputs (fed[0] known, fed[k >= 1] the guess for
+// the token after `known`'s k-th new entry), `pred[k]` the argmax after fed[0..k]. Appends
+// pred[0], then pred[k] for every k whose guess fed[k] equals (or, relaxed, is close to) the
+// token accepted just before it, until `known` holds `num_tokens`. Returns how many tokens came
+// from accepted guesses.
+int AcceptDraft(std::span<const int> fed, std::span<const int> pred, int num_tokens,
+                int relaxed_bins, std::vector<int>* known);
 
 class OpenVlaModel {
  public:
@@ -102,6 +122,20 @@ class OpenVlaModel {
   // writes num_tokens ids (the entering token first) to tokens[i]. Items are left at the last pass.
   absl::Status GreedyDecode(std::span<DecodeItem> items, int num_tokens,
                             std::vector<std::vector<int>>* tokens);
+  // Greedy decoding that checks a draft, several tokens per pass (Jacobi iteration over the
+  // multi-token decode pass). Item i enters with kv/plan set, `position` = the position where
+  // (*tokens)[i][0] is input (its prompt length) and (*tokens)[i] holding the c >= 1 tokens
+  // already known (the prefill's next token, plus any draft accepted in the prefill).
+  // (*drafts)[i] holds num_tokens guesses (entries past the known ones are fed, then replaced by
+  // each pass's predictions). Each pass feeds every unfinished item's last known token and its
+  // guesses for the rest. On return every (*tokens)[i] has num_tokens entries; (*passes)[i]
+  // counts the decode passes item i took part in and (*accepted)[i] the tokens that came from
+  // accepted guesses. With exact acceptance the tokens are greedy decoding's.
+  absl::Status VerifyDecode(std::span<DecodeItem> items, int num_tokens,
+                            std::span<const DraftOptions> options,
+                            std::vector<std::vector<int>>* drafts,
+                            std::vector<std::vector<int>>* tokens, std::vector<int>* passes,
+                            std::vector<int>* accepted);
 
  private:
   struct Impl;

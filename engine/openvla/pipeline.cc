@@ -120,27 +120,51 @@ absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepRes
 
   t0 = std::chrono::steady_clock::now();
   std::vector<PrefillItem> pre(inputs.size());
+  constexpr int kDraftInPrefill = kActionTokens - 1;  // the draft's last token predicts nothing
   for (size_t i = 0; i < inputs.size(); ++i) {
-    pre[i].kv = inputs[i].session->kv.get();
+    const Session& s = *inputs[i].session;
+    pre[i].kv = s.kv.get();
     pre[i].visual = visual.RowSlice(i * kNumVisualTokens, (i + 1) * kNumVisualTokens);
-    pre[i].text_ids = inputs[i].session->prompt_ids;
+    pre[i].text_ids = s.prompt_ids;
     pre[i].plan = inputs[i].plan;
     pre[i].capture = inputs[i].capture;
+    if (s.decode_mode == DecodeMode::kVerifyInPrefill &&
+        static_cast<int>(s.previous_tokens.size()) == kActionTokens) {
+      pre[i].draft = std::span<const int>(s.previous_tokens.data(), kDraftInPrefill);
+    }
   }
   RETURN_IF_ERROR(model_->Prefill(pre));
   RETURN_IF_ERROR(backend_->Synchronize());
   tm.prefill_ms = MsSince(t0);
 
   t0 = std::chrono::steady_clock::now();
-  std::vector<DecodeItem> dec(inputs.size());
-  for (size_t i = 0; i < inputs.size(); ++i) {
+  const size_t B = inputs.size();
+  std::vector<DecodeItem> dec(B);
+  std::vector<DraftOptions> options(B);
+  std::vector<std::vector<int>> drafts(B), tokens(B);
+  std::vector<int> prefill_accepted(B, 0);
+  for (size_t i = 0; i < B; ++i) {
+    const Session& s = *inputs[i].session;
     dec[i].kv = pre[i].kv;
     dec[i].plan = inputs[i].plan;
-    dec[i].token = pre[i].next_token;
-    dec[i].position = inputs[i].session->prompt_length;
+    dec[i].position = s.prompt_length;
+    options[i].speculate = s.decode_mode != DecodeMode::kGreedy;
+    options[i].relaxed_bins = s.decode_mode == DecodeMode::kRelaxed ? s.relaxed_bins : -1;
+    if (options[i].speculate && static_cast<int>(s.previous_tokens.size()) == kActionTokens) {
+      drafts[i] = s.previous_tokens;
+    }
+    if (!pre[i].draft.empty()) {
+      std::vector<int> fed = {s.prompt_ids.back()}, pred = {pre[i].next_token};
+      fed.insert(fed.end(), pre[i].draft.begin(), pre[i].draft.end());
+      pred.insert(pred.end(), pre[i].draft_next_tokens.begin(), pre[i].draft_next_tokens.end());
+      prefill_accepted[i] = AcceptDraft(fed, pred, kActionTokens, -1, &tokens[i]);
+    } else {
+      tokens[i] = {pre[i].next_token};
+    }
   }
-  std::vector<std::vector<int>> tokens;
-  RETURN_IF_ERROR(model_->GreedyDecode(dec, kActionTokens, &tokens));
+  std::vector<int> passes, accepted;
+  RETURN_IF_ERROR(
+      model_->VerifyDecode(dec, kActionTokens, options, &drafts, &tokens, &passes, &accepted));
   RETURN_IF_ERROR(backend_->Synchronize());
   tm.decode_ms = MsSince(t0);
 
@@ -156,6 +180,9 @@ absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepRes
     r.tokens_per_layer = std::move(pre[i].tokens_per_layer);
     r.prefill_flops = pre[i].flops;
     r.full_prefill_flops = FullPrefillFlops(inputs[i].session->prompt_length);
+    r.decode_passes = passes[i];
+    r.draft_accepted = accepted[i] + prefill_accepted[i];
+    inputs[i].session->previous_tokens = tokens[i];
     r.timings = tm;
   }
   return absl::OkStatus();

@@ -34,12 +34,23 @@ struct ModelInfo {
   std::vector<std::string> unnorm_keys;
 };
 
+// How a session's 7 action tokens are decoded.
+enum class DecodeMode {
+  kGreedy,           // 6 decode passes of one token
+  kVerify,           // lossless: the previous step's tokens as a draft, verified in decode passes
+  kVerifyInPrefill,  // lossless: the draft rides along in the prefill (6 more rows), then as kVerify
+  kRelaxed,          // lossy: as kVerify, accepting drafted tokens within ±relaxed_bins
+};
+
 // Per-episode state kept by the engine: the prompt, its statistics key and the KV cache.
 struct Session {
   std::vector<int> prompt_ids;  // BOS first
   std::string unnorm_key;
   std::unique_ptr<kv_cache::KvCache> kv;
   int prompt_length = 0;        // BOS + 256 + text
+  DecodeMode decode_mode = DecodeMode::kGreedy;
+  int relaxed_bins = 9;              // kRelaxed's tolerance (Spec-VLA's default)
+  std::vector<int> previous_tokens;  // the last step's 7 tokens: the next step's draft
 };
 
 struct StepInput {
@@ -62,6 +73,8 @@ struct StepResult {
   std::vector<int> tokens_per_layer;
   double prefill_flops = 0;
   double full_prefill_flops = 0;
+  int decode_passes = 0;   // decode passes this step ran (6 for greedy decoding)
+  int draft_accepted = 0;  // tokens that came from accepted draft guesses
   StepTimings timings;  // of the whole batch the step ran in
 };
 
