@@ -32,6 +32,8 @@ BUDGET=${BUDGET:-540}
 BENCH_STEPS=${BENCH_STEPS:-10}
 BENCH_BATCHES=${BENCH_BATCHES:-1,8,16,32}
 BENCH_REUSE=${BENCH_REUSE:-none,infoentropy}
+BENCH_DECODE=${BENCH_DECODE:-greedy,verify,verify_prefill}
+BENCH_HOLD=${BENCH_HOLD:-256}
 ANCHOR_BATCHES=${ANCHOR_BATCHES:-1,8,16,32}
 SKIP=" ${SKIP:-} "
 T0=$SECONDS
@@ -138,7 +140,7 @@ for so in libcuda.so.1 libcublasLt.so.13 libcublas.so.13 libcudart.so.13; do
   fi
 done
 vrun() { LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$@"; }
-export VLA_LIBS BIN WORK OUT ROOT BENCH_STEPS BENCH_BATCHES BENCH_REUSE ANCHOR_BATCHES
+export VLA_LIBS BIN WORK OUT ROOT BENCH_STEPS BENCH_BATCHES BENCH_REUSE ANCHOR_BATCHES BENCH_DECODE BENCH_HOLD
 export -f vrun
 note "LD_LIBRARY_PATH for our binaries: $VLA_LIBS"
 
@@ -182,7 +184,7 @@ run_step kernels 60 kernels
 # --- benchmarks -----------------------------------------------------------------------------
 bench() {
   vrun "$BIN/vla-bench" --device=cuda --batch="$BENCH_BATCHES" --steps="$BENCH_STEPS" --warmup=3 \
-    --reuse="$1" --json="$OUT/bench.json" \
+    --reuse="$1" --decode="$BENCH_DECODE" --hold_sessions="$BENCH_HOLD" --json="$OUT/bench.json" \
     --card="$(timeout 10 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -n 1)"
 }
 bench_with_fallback() {

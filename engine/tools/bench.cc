@@ -90,6 +90,10 @@ ABSL_FLAG(int, steps, 10, "timed steps per (reuse, batch) run");
 ABSL_FLAG(int, warmup, 3, "untimed steps before them (the episode's t = 0 is one of them)");
 ABSL_FLAG(std::vector<std::string>, reuse, std::vector<std::string>({"none"}),
           "comma-separated: none | infoentropy (or another reuse policy) | fixed:<fraction>");
+ABSL_FLAG(std::vector<std::string>, decode, std::vector<std::string>({"greedy"}),
+          "decode modes to run: greedy, verify, verify_prefill, relaxed (comma list)");
+ABSL_FLAG(int, hold_sessions, 0,
+          "after the runs, allocate this many sessions' KV caches at once and report how many fit");
 ABSL_FLAG(bool, tiny, false, "the tiny model's shapes instead of OpenVLA-7B (CPU smoke runs)");
 ABSL_FLAG(std::string, json, "", "write the results as JSON to this path");
 ABSL_FLAG(uint64_t, seed, 1, "seed of the random weights");
@@ -378,7 +382,17 @@ struct BenchSession {
   openvla::ReusePlan plan;
   openvla::AttentionCapture capture;
   std::vector<int> tokens;
+  std::vector<int> prev_tokens;  // the previous step's tokens: the verify modes' draft
 };
+
+absl::StatusOr<openvla::DecodeMode> ParseDecodeMode(const std::string& s) {
+  if (s == "greedy") return openvla::DecodeMode::kGreedy;
+  if (s == "verify") return openvla::DecodeMode::kVerify;
+  if (s == "verify_prefill") return openvla::DecodeMode::kVerifyInPrefill;
+  if (s == "relaxed") return openvla::DecodeMode::kRelaxed;
+  return absl::InvalidArgumentError(
+      absl::StrCat("--decode=", s, ": expected greedy, verify, verify_prefill or relaxed"));
+}
 
 // The plan of this step for one session (the server's RunSteps, minus the staleness cap).
 absl::Status MakePlan(const ReuseSetting& r, int num_layers, int num_text, BenchSession& s,
@@ -441,7 +455,8 @@ struct RunResult {
 };
 
 absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, const Costs& costs,
-                                 const ReuseSetting& reuse, int B, int steps, int warmup,
+                                 const ReuseSetting& reuse, const std::string& decode_name,
+                                 openvla::DecodeMode decode_mode, int B, int steps, int warmup,
                                  DeviceMemory& mem) {
   const auto& cfg = model.config();
   const auto& t = cfg.text;
@@ -462,7 +477,7 @@ absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, cons
   const int decode_passes = openvla::kActionTokens - 1;
   std::vector<double> step_ms, total_ms, pre_ms, sel_ms, vis_ms, prefill_ms, decode_ms;
   std::vector<std::vector<double>> pass_ms(decode_passes);
-  std::vector<double> flops_mean, reused, affected_per_step;
+  std::vector<double> flops_mean, reused, affected_per_step, passes_run, accepted_run;
   std::vector<int> tokens0;
   std::vector<double> action0;
   for (int step = 0; step < warmup + steps; ++step) {
@@ -507,6 +522,10 @@ absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, cons
       const auto& cap = sessions[b].capture;
       const bool want = cap.text_to_vision_mean || cap.layer_entropy || !cap.layers.empty();
       pre[b].capture = want ? &cap : nullptr;
+      if (decode_mode == openvla::DecodeMode::kVerifyInPrefill &&
+          static_cast<int>(sessions[b].prev_tokens.size()) == openvla::kActionTokens) {
+        pre[b].draft = std::span<const int>(sessions[b].prev_tokens.data(), decode_passes);
+      }
     }
     RETURN_IF_ERROR(model.Prefill(pre));
     RETURN_IF_ERROR(be.Synchronize());
@@ -523,16 +542,53 @@ absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, cons
     }
     std::vector<double> passes(decode_passes);
     const auto t_dec = Clock::now();
-    for (int k = 0; k < decode_passes; ++k) {
-      t0 = Clock::now();
-      RETURN_IF_ERROR(model.Decode(dec));
-      RETURN_IF_ERROR(be.Synchronize());
-      passes[k] = MsSince(t0);
-      for (int b = 0; b < B; ++b) {
-        sessions[b].tokens.push_back(dec[b].next_token);
-        dec[b].token = dec[b].next_token;
-        dec[b].position++;
+    double step_passes = decode_passes, step_accepted = 0;
+    if (decode_mode == openvla::DecodeMode::kGreedy) {
+      for (int k = 0; k < decode_passes; ++k) {
+        t0 = Clock::now();
+        RETURN_IF_ERROR(model.Decode(dec));
+        RETURN_IF_ERROR(be.Synchronize());
+        passes[k] = MsSince(t0);
+        for (int b = 0; b < B; ++b) {
+          sessions[b].tokens.push_back(dec[b].next_token);
+          dec[b].token = dec[b].next_token;
+          dec[b].position++;
+        }
       }
+    } else {
+      // The engine's multi-token verification (Pipeline::Step's decode, verbatim in effect).
+      std::vector<openvla::DraftOptions> options(B);
+      std::vector<std::vector<int>> drafts(B), tokens(B);
+      int prefill_accepted = 0;
+      for (int b = 0; b < B; ++b) {
+        options[b].speculate = true;
+        options[b].relaxed_bins = decode_mode == openvla::DecodeMode::kRelaxed ? 9 : -1;
+        if (static_cast<int>(sessions[b].prev_tokens.size()) == openvla::kActionTokens) {
+          drafts[b] = sessions[b].prev_tokens;
+        }
+        if (!pre[b].draft.empty()) {
+          std::vector<int> fed = {ids.back()}, pred = {pre[b].next_token};
+          fed.insert(fed.end(), pre[b].draft.begin(), pre[b].draft.end());
+          pred.insert(pred.end(), pre[b].draft_next_tokens.begin(),
+                      pre[b].draft_next_tokens.end());
+          prefill_accepted +=
+              openvla::AcceptDraft(fed, pred, openvla::kActionTokens, -1, &tokens[b]);
+        } else {
+          tokens[b] = {pre[b].next_token};
+        }
+      }
+      std::vector<int> run_passes, accepted;
+      RETURN_IF_ERROR(model.VerifyDecode(dec, openvla::kActionTokens, options, &drafts, &tokens,
+                                         &run_passes, &accepted));
+      RETURN_IF_ERROR(be.Synchronize());
+      step_passes = 0;
+      step_accepted = prefill_accepted;
+      for (int b = 0; b < B; ++b) {
+        sessions[b].tokens = tokens[b];
+        step_passes = std::max(step_passes, static_cast<double>(run_passes[b]));
+        step_accepted += accepted[b];
+      }
+      step_accepted /= B;
     }
     const double t_decode = MsSince(t_dec);
     const double t_s = MsSince(t_step);
@@ -550,6 +606,7 @@ absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, cons
       s.prev_stats = std::move(pre[b].stats);
       s.prev_entropies.assign(s.prev_stats.layer_entropy.begin(), s.prev_stats.layer_entropy.end());
       s.prev_frame = std::move(frames[b]);
+      s.prev_tokens = s.tokens;
       s.have_prev = true;
       s.t++;
     }
@@ -563,11 +620,15 @@ absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, cons
       vis_ms.push_back(t_vis);
       prefill_ms.push_back(t_prefill);
       decode_ms.push_back(t_decode);
-      for (int k = 0; k < decode_passes; ++k) pass_ms[k].push_back(passes[k]);
+      if (decode_mode == openvla::DecodeMode::kGreedy) {
+        for (int k = 0; k < decode_passes; ++k) pass_ms[k].push_back(passes[k]);
+      }
       double f = 0;
       for (const auto& p : pre) f += p.flops;
       flops_mean.push_back(f / B);
       reused.push_back(affected / B);
+      passes_run.push_back(step_passes);
+      accepted_run.push_back(step_accepted);
     }
     std::fprintf(stderr, "  [%s B=%d] step %d%s: %.2f ms (vision %.2f, prefill %.2f, decode %.2f), "
                  "%.1f tokens reused\n", reuse.name.c_str(), B, step, timed ? "" : " (warmup)", t_s,
@@ -612,7 +673,7 @@ absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, cons
       {"decode_total", ToJson(Summarize(decode_ms))},
   };
   nlohmann::json passes = nlohmann::json::array();
-  for (int k = 0; k < decode_passes; ++k) {
+  for (int k = 0; k < decode_passes && decode_mode == openvla::DecodeMode::kGreedy; ++k) {
     nlohmann::json p = ToJson(Summarize(pass_ms[k]));
     p["pass"] = k + 1;
     p["floor_ms"] = floor_pass[k];
@@ -621,6 +682,10 @@ absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, cons
   stages["decode_passes"] = passes;
   rr.json = {
       {"reuse", reuse.name},
+      {"decode", decode_name},
+      {"decode_passes_per_step_mean", Summarize(passes_run).mean},
+      {"decode_passes_note", "passes the batch ran per step (the most any session needed)"},
+      {"draft_tokens_accepted_mean", Summarize(accepted_run).mean},
       {"batch", B},
       {"steps", steps},
       {"warmup", warmup},
@@ -828,22 +893,36 @@ int Main(int argc, char** argv) {
   nlohmann::json runs = nlohmann::json::array();
   std::vector<std::string> table;
   bool failed = false;
+  std::vector<std::pair<std::string, openvla::DecodeMode>> decodes;
+  for (const std::string& d : absl::GetFlag(FLAGS_decode)) {
+    auto m = ParseDecodeMode(d);
+    if (!m.ok()) {
+      std::cerr << "vla-bench: " << m.status().message() << "\n";
+      return 2;
+    }
+    decodes.push_back({d, *m});
+  }
+  for (const auto& [decode_name, decode_mode] : decodes) {
   for (const ReuseSetting& r : reuses) {
     for (int B : batches) {
       DeviceMemory run_mem;
       run_mem.device = device_index;
-      auto rr = RunOne(*model, *backend, costs, r, B, steps, warmup, run_mem);
+      auto rr = RunOne(*model, *backend, costs, r, decode_name, decode_mode, B, steps, warmup,
+                       run_mem);
+      const std::string label = absl::StrCat(r.name, "/", decode_name);
       if (!rr.ok()) {
-        std::cerr << "vla-bench: reuse " << r.name << " batch " << B << ": " << rr.status() << "\n";
-        runs.push_back({{"reuse", r.name}, {"batch", B}, {"error", rr.status().ToString()}});
+        std::cerr << "vla-bench: " << label << " batch " << B << ": " << rr.status() << "\n";
+        runs.push_back({{"reuse", r.name}, {"decode", decode_name}, {"batch", B},
+                        {"error", rr.status().ToString()}});
         failed = true;
         continue;
       }
       runs.push_back(rr->json);
-      table.push_back(absl::StrFormat("%-14s %5d %10.2f %10.2f %10.2f %8.2fx %10.1f %8.1f",
-                                      r.name, B, rr->step_p50, rr->total_p50, rr->floor_step,
+      table.push_back(absl::StrFormat("%-22s %5d %10.2f %10.2f %10.2f %8.2fx %10.1f %8.1f %6.2f",
+                                      label, B, rr->step_p50, rr->total_p50, rr->floor_step,
                                       rr->floor_step > 0 ? rr->step_p50 / rr->floor_step : 0.0,
-                                      rr->actions_per_s, rr->reused_mean));
+                                      rr->actions_per_s, rr->reused_mean,
+                                      rr->json["decode_passes_per_step_mean"].get<double>()));
       // Write after every run so a run cut short by a timeout leaves what it had.
       if (!absl::GetFlag(FLAGS_json).empty()) {
         nlohmann::json partial = out;
@@ -852,6 +931,29 @@ int Main(int argc, char** argv) {
         f << partial.dump(2) << "\n";
       }
     }
+  }
+  }
+  // Live sessions held at once: KV caches allocated until the count or the memory runs out.
+  if (const int want = absl::GetFlag(FLAGS_hold_sessions); want > 0) {
+    auto pool = kv_cache::KvPool::Create(backend.get(), int64_t{1} << 62);
+    std::vector<std::unique_ptr<kv_cache::KvCache>> held;
+    std::string stop = "all allocated";
+    for (int i = 0; i < want; ++i) {
+      auto kv = pool->Acquire(t.num_hidden_layers, capacity, kvd);
+      if (!kv.ok()) {
+        stop = kv.status().ToString();
+        break;
+      }
+      held.push_back(std::move(*kv));
+    }
+    const absl::Status sync = backend->Synchronize();
+    out["held_sessions"] = {{"requested", want},
+                            {"held", held.size()},
+                            {"kv_bytes_held", static_cast<double>(pool->used_bytes())},
+                            {"device_used_bytes", mem.used_now()},
+                            {"stopped_by", sync.ok() ? stop : sync.ToString()}};
+    std::fprintf(stderr, "vla-bench: held %zu of %d sessions' KV caches at once (%.1f GB)\n",
+                 held.size(), want, pool->used_bytes() / 1e9);
   }
   out["runs"] = runs;
   {
@@ -871,8 +973,8 @@ int Main(int argc, char** argv) {
               "from KV bytes alone)\n",
               card.c_str(), backend->name().c_str(), n, kv_bytes / 1e6,
               std::floor(card_mem / kv_bytes), card_mem / 1e9);
-  std::printf("%-14s %5s %10s %10s %10s %9s %10s %8s\n", "reuse", "batch", "step_p50", "total_p50",
-              "floor_ms", "x_floor", "actions/s", "reused");
+  std::printf("%-22s %5s %10s %10s %10s %9s %10s %8s %6s\n", "reuse/decode", "batch", "step_p50",
+              "total_p50", "floor_ms", "x_floor", "actions/s", "reused", "passes");
   for (const auto& line : table) std::printf("%s\n", line.c_str());
   return failed ? 1 : 0;
 }
