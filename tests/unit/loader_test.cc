@@ -83,7 +83,7 @@ TEST_F(LoaderTest, TinyCheckpointLoads) {
   ASSERT_TRUE(m.ok()) << m.status();
   const auto& c = (*m)->config();
   EXPECT_EQ(c.text.hidden_size, 128);
-  EXPECT_EQ(c.text.num_hidden_layers, 2);
+  EXPECT_EQ(c.text.num_hidden_layers, 16);
   EXPECT_EQ(c.dino.embed_dim, 64);
   EXPECT_EQ(c.siglip.embed_dim, 96);
   EXPECT_EQ(c.action_vocab_size(), 1024);
@@ -154,8 +154,8 @@ TEST_F(LoaderTest, UnexpectedExtraTensorIsNamed) {
 }
 
 TEST_F(LoaderTest, ExtraLayerBeyondConfigIsRejected) {
-  // A third decoder layer the config does not have.
-  const std::string name = "language_model.model.layers.2.input_layernorm.weight";
+  // A decoder layer past the config's 16 (0..15).
+  const std::string name = "language_model.model.layers.16.input_layernorm.weight";
   const std::string d = Variant(
       "extra_layer", [](const auto&, auto*) { return true; },
       [&](SafetensorsWriter* w) { ASSERT_TRUE(w->AddBf16(name, {128}, std::vector<float>(128)).ok()); });

@@ -69,6 +69,14 @@ class ModelBatchTest : public ::testing::Test {
     return s.ok() ? std::move(*s) : nullptr;
   }
 
+  // Rows computed per layer when `skipped` visual tokens stop at layer `from`: n before it,
+  // n - skipped from it on, for every layer of the model.
+  std::vector<int> RowsPerLayer(int n, int skipped, int from) const {
+    std::vector<int> rows(pipe_->info().llm_layers, n);
+    for (int l = from; l < static_cast<int>(rows.size()); ++l) rows[l] = n - skipped;
+    return rows;
+  }
+
   StepResult Step1(Session* s, const RgbImage& im, const ReusePlan* plan = nullptr,
                    const AttentionCapture* cap = nullptr) {
     StepInput in{s, &im, plan, cap};
@@ -151,8 +159,8 @@ TEST_F(ModelBatchTest, ReuseOnIdenticalFrameMatchesFullRecompute) {
   EXPECT_EQ(full.prefill_flops, full.full_prefill_flops);
   // (e) rows computed per layer.
   const int n = s->prompt_length;
-  EXPECT_EQ(reused.tokens_per_layer, (std::vector<int>{n, n - 90}));
-  EXPECT_EQ(full.tokens_per_layer, (std::vector<int>{n, n}));
+  EXPECT_EQ(reused.tokens_per_layer, RowsPerLayer(n, 90, 1));
+  EXPECT_EQ(full.tokens_per_layer, RowsPerLayer(n, 0, 1));
 }
 
 TEST_F(ModelBatchTest, ReuseOfADifferentFrameIsNotARecompute) {
@@ -179,7 +187,7 @@ TEST_F(ModelBatchTest, DropPlanChangesLogitsAndSavesFlops) {
   EXPECT_LT(dropped.prefill_flops, full.prefill_flops);
   EXPECT_EQ(dropped.full_prefill_flops, full.prefill_flops);
   const int n = s->prompt_length;
-  EXPECT_EQ(dropped.tokens_per_layer, (std::vector<int>{n, n - 128}));
+  EXPECT_EQ(dropped.tokens_per_layer, RowsPerLayer(n, 128, 1));
 }
 
 TEST_F(ModelBatchTest, DecodeHidesTheKeysThePlanDropped) {
@@ -228,7 +236,7 @@ TEST_F(ModelBatchTest, AttentionCaptureShapesAndRanges) {
     EXPECT_LE(sum, 1.0 + 1e-5) << "row " << t;
     EXPECT_GT(sum, 0.0) << "row " << t;
   }
-  ASSERT_EQ(r.stats.layer_entropy.size(), 2u);
+  ASSERT_EQ(r.stats.layer_entropy.size(), static_cast<size_t>(pipe_->info().llm_layers));
   for (float e : r.stats.layer_entropy) {
     EXPECT_TRUE(std::isfinite(e));
     EXPECT_GE(e, 0.f);

@@ -3,7 +3,8 @@
 // parsed here independently of the engine's reader.
 #include "engine/tools/lib/tiny_model.h"
 
-
+#include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <filesystem>
@@ -170,6 +171,54 @@ TEST_F(TinyModelTest, EveryTensorIsRandomisedAtAUsefulScale) {
   EXPECT_NEAR(std::sqrt(sq / w.size()), 1.0 / std::sqrt(344.0), 0.005);
 }
 
+TEST(TinyAttentionSharpnessTest, BroadFirstLayersThenSeededSpread) {
+  const int layers = TinyOpenVlaConfig().text.num_hidden_layers;
+  const int heads = TinyOpenVlaConfig().text.num_attention_heads;
+  EXPECT_GE(layers, 16) << "the papers' layer indices 2, 6, 9, 11, 15 must be distinct layers";
+  double lo = 1e9, hi = -1e9;
+  for (int l = 0; l < layers; ++l) {
+    for (int h = 0; h < heads; ++h) {
+      const double tau = TinyAttentionSharpness(0, l, h);
+      EXPECT_EQ(tau, TinyAttentionSharpness(0, l, h));
+      if (l < kTinyBroadLayers) {
+        EXPECT_EQ(tau, 1.0) << "layer " << l;
+        continue;
+      }
+      EXPECT_GE(tau, kTinySharpnessMin);
+      EXPECT_LT(tau, kTinySharpnessMax);
+      lo = std::min(lo, tau);
+      hi = std::max(hi, tau);
+    }
+  }
+  EXPECT_GT(hi - lo, 1.0) << "heads and layers should differ in focus";
+  EXPECT_NE(TinyAttentionSharpness(0, 5, 1), TinyAttentionSharpness(1, 5, 1));
+}
+
+TEST_F(TinyModelTest, QueryAndKeyRowsCarryTheSharpness) {
+  const fs::path dir = root_ / "m";
+  ASSERT_TRUE(WriteTinyModel(dir.string(), 3, 1).ok());
+  const Parsed p = ParseSafetensors(ReadBytes(dir / "model.safetensors"));
+  const int head_dim = TinyOpenVlaConfig().text.head_dim();
+  for (int layer : {0, 7}) {
+    for (const char* proj : {"q_proj", "k_proj", "v_proj"}) {
+      const std::string name = "language_model.model.layers." + std::to_string(layer) +
+                               ".self_attn." + proj + ".weight";
+      const std::vector<float> w = TensorValues(p, name);
+      const size_t cols = 128;
+      for (int head = 0; head < 4; ++head) {
+        double sq = 0;
+        for (size_t i = head * head_dim * cols; i < (head + 1) * head_dim * cols; ++i) {
+          sq += static_cast<double>(w[i]) * w[i];
+        }
+        const double rms = std::sqrt(sq / (head_dim * cols));
+        const double tau = std::string(proj) == "v_proj" ? 1.0 : TinyAttentionSharpness(3, layer, head);
+        EXPECT_NEAR(rms, std::sqrt(tau / 128.0), 0.06 * std::sqrt(tau / 128.0))
+            << name << " head " << head;
+      }
+    }
+  }
+}
+
 TEST_F(TinyModelTest, SameSeedGivesIdenticalBytes) {
   ASSERT_TRUE(WriteTinyModel((root_ / "a").string(), 7, 1).ok());
   ASSERT_TRUE(WriteTinyModel((root_ / "b").string(), 7, 1).ok());
@@ -266,7 +315,7 @@ TEST_F(TinyModelTest, ConfigJsonSpellsOutEverything) {
   const json& t = c["text_config"];
   EXPECT_EQ(t["hidden_size"], 128);
   EXPECT_EQ(t["intermediate_size"], 344);
-  EXPECT_EQ(t["num_hidden_layers"], 2);
+  EXPECT_EQ(t["num_hidden_layers"], 16);
   EXPECT_EQ(t["num_attention_heads"], 4);
   EXPECT_EQ(t["num_key_value_heads"], 4);
   EXPECT_EQ(t["vocab_size"], 1088);

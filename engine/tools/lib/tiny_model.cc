@@ -2,7 +2,6 @@
 
 #include <cmath>
 #include <cstdio>
-#include <cstdlib>
 #include <filesystem>
 #include <map>
 #include <nlohmann/json.hpp>
@@ -95,7 +94,8 @@ Init InitFor(const TensorSpec& t) {
 // The decoder layer of a q_proj / k_proj weight name ("language_model.model.layers.7.self_attn.
 // q_proj.weight" -> 7), or -1 for every other tensor.
 int QueryKeyLayer(const std::string& name) {
-  static const std::regex kQk(R"(language_model\.model\.layers\.([0-9]+)\.self_attn\.[qk]_proj\.weight)");
+  static const std::regex kQk(
+      R"(language_model\.model\.layers\.([0-9]+)\.self_attn\.[qk]_proj\.weight)");
   std::smatch m;
   if (!std::regex_match(name, m, kQk)) return -1;
   return std::stoi(m[1].str());
@@ -114,13 +114,13 @@ std::vector<float> RandomValues(const TensorSpec& t, uint64_t seed) {
   const int64_t cols = t.shape.size() == 2 ? t.shape[1] : numel;
   const int64_t head_dim = TinyOpenVlaConfig().text.head_dim();
   std::vector<float> v(static_cast<size_t>(numel));
-  double std = init.std;
+  double sd = init.std;
   for (int64_t i = 0; i < numel; ++i) {
     if (qk_layer >= 0 && i % cols == 0) {
       const int head = static_cast<int>(i / cols / head_dim);
-      std = init.std * std::sqrt(TinyAttentionSharpness(seed, qk_layer, head));
+      sd = init.std * std::sqrt(TinyAttentionSharpness(seed, qk_layer, head));
     }
-    v[static_cast<size_t>(i)] = static_cast<float>(init.mean + std * rng.Normal());
+    v[static_cast<size_t>(i)] = static_cast<float>(init.mean + sd * rng.Normal());
   }
   return v;
 }
@@ -356,16 +356,13 @@ absl::Status WriteWeights(const fs::path& dir, const std::vector<TensorSpec>& sp
 }  // namespace
 
 double TinyAttentionSharpness(uint64_t seed, int layer, int head) {
-  if (const char* e = std::getenv("VLA_TINY_TAU")) {  // EXPERIMENT ONLY
-    double a, b, c;
-    if (std::sscanf(e, "%lf,%lf,%lf", &a, &b, &c) == 3) {
-      if (layer < 2) return a;
-      SplitMix64 r(seed ^ Fnv1a64("attention_sharpness") ^ (uint64_t(layer) << 32) ^ uint64_t(head));
-      const double u = static_cast<double>(r.Next() >> 11) * 0x1.0p-53;
-      return b + (c - b) * u;
-    }
-  }
-  return 1.0;
+  if (layer < kTinyBroadLayers) return 1.0;
+  // One value per (seed, layer, head), independent of every tensor's stream; the uniform is an
+  // exact 53-bit fraction, so the result is the same on every platform.
+  SplitMix64 rng(SplitMix64(seed ^ Fnv1a64("attention_sharpness")).Next() ^
+                 (static_cast<uint64_t>(layer) << 32) ^ static_cast<uint64_t>(head));
+  const double u = static_cast<double>(rng.Next() >> 11) * 0x1.0p-53;
+  return kTinySharpnessMin + (kTinySharpnessMax - kTinySharpnessMin) * u;
 }
 
 checkpoint::OpenVlaConfig TinyOpenVlaConfig() {

@@ -1,6 +1,7 @@
 // The tiny random OpenVLA checkpoint (openvla-spec.md §11.2-§11.4): the openvla-7b tensor names
 // and file layout at tiny widths, random BF16 weights from a seed. It is the embedded default
-// model of the server and the input of the golden tests.
+// model of the server and the model of the unit, server, e2e and CUDA model tests (the golden
+// tests have their own checkpoint, made by tests/golden/make_golden.py).
 //
 // Dimensions (TinyOpenVlaConfig()):
 //   DINO-like tower   embed 64, depth 4, 4 heads, MLP 256, cls + 4 registers, LayerScale,
@@ -8,8 +9,34 @@
 //   SigLIP-like tower embed 96, depth 4, 4 heads, MLP 384, no prefix tokens, no LayerScale,
 //                     feature = output of block 2; final norm and attn_pool present but unused
 //   projector         160 → 640 → 128 → 128
-//   Llama             hidden 128, 2 layers, 4 heads (head_dim 32), 4 KV heads, MLP 344,
+//   Llama             hidden 128, 16 layers, 4 heads (head_dim 32), 4 KV heads, MLP 344,
 //                     vocab 1088 = 1024 pieces + <PAD> (1024), padded to a multiple of 64
+//
+// Why 16 decoder layers: the reuse methods name layers of the 32-layer Llama-2-7B (pruning
+// layers 2, 6, 9, 11; VLA-Cache's statistics layer 15; SparseVLM's 2, 6, 15) and smaller
+// models clamp them onto their last layer (selection/layer_reuse.h MapLayer). 16 is the
+// smallest depth on which all of them are distinct layers, so the layer-adaptive reuse ratios
+// (reuse-methods.md B.5: min-max normalised over the layers) take more values than 0 and 1.
+// It costs about 2.1 GFLOP per prefill (~0.1 s on the 2-core CI machine, CPU backend).
+//
+// Why the query/key scale (TinyAttentionSharpness): with every matrix at std 1/sqrt(fan_in),
+// the attention logits q.k/sqrt(head_dim) have std ~1 in every layer and head, so every layer
+// attends almost uniformly (row entropy within ~0.1 nat of log N for the ~285 prompt keys);
+// per-layer entropies then differ only by noise and the attention rankings of the policies
+// rank noise. Trained Llama-2 models look different: the first two layers attend broadly,
+// from layer 2 on attention is sparse (the observation FastV's K = 2 rests on), and heads and
+// layers differ widely in how focused they are. The tiny model imitates that shape, nothing
+// more: the q_proj and k_proj rows of head h in layer l have std sqrt(tau(l, h))/sqrt(fan_in),
+// so that head's logits have std ~tau(l, h), with
+//   tau = 1 in layers 0 and 1 (broad), and
+//   tau ~ Uniform[1.5, 4.0] per (layer, head) from layer 2 on, drawn from the seed.
+// The upper end lies above sqrt(2 ln 285) ~ 3.4, the logit spread beyond which a softmax over
+// ~285 Gaussian logits concentrates on a few keys; the lower end is still broad. The range
+// comes from that argument, not from a search: besides tau = 1 only one neighbouring range,
+// [2, 5], was tried, and on an 8-step synthetic episode it moved InfoEntropy's mean reuse by
+// two points (24 % -> 26 %). No test depends on the exact values.
+// Effect on the embedded model (seed 0, synthetic episode): head-mean row entropies of the
+// text rows range from ~4.6 to ~5.5 nats across layers, instead of 5.45-5.55 with tau = 1.
 #pragma once
 
 #include <cstdint>
@@ -41,6 +68,12 @@ checkpoint::OpenVlaConfig TinyOpenVlaConfig();
 // means the directory is complete. `shards` must be in [1, number of tensors].
 absl::Status WriteTinyModel(const std::string& dir, uint64_t seed, int shards);
 
+// The attention sharpness tau of head `head` in decoder layer `layer` of the model of `seed`
+// (see above): 1 for layer < kTinyBroadLayers, else in [kTinySharpnessMin, kTinySharpnessMax).
+// Deterministic (integer PRNG).
+inline constexpr int kTinyBroadLayers = 2;
+inline constexpr double kTinySharpnessMin = 1.5;
+inline constexpr double kTinySharpnessMax = 4.0;
 double TinyAttentionSharpness(uint64_t seed, int layer, int head);
 
 }  // namespace vla::tools
