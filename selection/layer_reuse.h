@@ -10,7 +10,7 @@
 namespace vla::selection {
 
 // Layer indices in the papers refer to the 32-layer Llama-2-7B. On a model with num_layers
-// layers (the tiny test model has 2-4) a layer index l is used as min(l, num_layers - 1):
+// layers (the embedded tiny model has 16) a layer index l is used as min(l, num_layers - 1):
 // the identity on the 7B model, and on a small model every method still acts on its last
 // layer(s) instead of silently doing nothing. Statistics layers (VLA-Cache's relevance layer 15)
 // and first-skipped layers (pruning layers {2, 6, 9, 11}, FastV's K, SparseVLM's layer + 1) are

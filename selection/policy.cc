@@ -248,8 +248,9 @@ absl::StatusOr<std::vector<int>> Raters(const StepInputs& in) {
   if (in.hidden < 1 || in.visual_embeds.size() != kNumVisualTokens * h ||
       in.text_embeds.size() != static_cast<std::size_t>(in.num_text) * h) {
     return absl::InvalidArgumentError(absl::StrCat(
-        "sparsevlm needs the current step's input embeddings: visual 256 x hidden and text "
-        "num_text x hidden with hidden >= 1; got hidden ",
+        "sparsevlm needs input embeddings (the current step's, or with prune_attention = "
+        "previous step the last step's): visual 256 x hidden and text num_text x hidden with "
+        "hidden >= 1; got hidden ",
         in.hidden, ", visual ", in.visual_embeds.size(), ", text ", in.text_embeds.size(),
         " floats"));
   }
@@ -436,11 +437,26 @@ absl::StatusOr<TokenPlan> MakeTokenPlan(PolicyKind kind, const PolicyParams& p,
     }
     case PolicyKind::kSparseVlm: {
       if (absl::Status s = CheckPruneInputs(kind, in); !s.ok()) return s;
+      std::vector<PruneStage> stages =
+          SparseVlmStages(p.sparsevlm_layers, p.sparsevlm_keep, in.num_layers);
+      switch (p.prune_attention) {
+        case PruneAttention::kCurrentStep:
+          if (in.visual_embeds.empty() && in.text_embeds.empty()) {
+            // The raters come from this step's input embeddings, which the engine has only
+            // inside the prefill: it calls ApplyInStepRaters before the first stage.
+            TokenPlan plan;
+            plan.stages = std::move(stages);
+            plan.raters_pending = true;
+            return plan;
+          }
+          break;
+        case PruneAttention::kPreviousStep:
+          if (in.t <= 0) return TokenPlan{};  // no previous step: full prefill
+          break;
+      }
       absl::StatusOr<std::vector<int>> raters = Raters(in);
       if (!raters.ok()) return raters.status();
-      return PrunePlan(kind, p, in,
-                       SparseVlmStages(p.sparsevlm_layers, p.sparsevlm_keep, in.num_layers),
-                       *std::move(raters));
+      return PrunePlan(kind, p, in, std::move(stages), *std::move(raters));
     }
   }
   return absl::InternalError("unhandled PolicyKind");

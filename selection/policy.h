@@ -129,8 +129,12 @@ struct StepInputs {
   // only, VLA-Cache over every query row of the prefill.
   std::span<const double> layer_entropies;
 
-  // Current step's input embeddings (SparseVLM raters): 256 x hidden visual (projector output)
-  // and |W| x hidden text (embedding rows), row-major.
+  // Input embeddings for SparseVLM's raters: 256 x hidden visual (projector output) and
+  // |W| x hidden text (embedding rows), row-major. With PruneAttention::kCurrentStep they are
+  // this step's, or both empty: the plan then leaves the raters to the engine
+  // (TokenPlan::raters_pending, ApplyInStepRaters). With kPreviousStep they are the last
+  // step's (labelled deviation: the text rows are the same every step, the visual rows are
+  // the previous frame's); unused at t = 0.
   std::span<const float> visual_embeds;
   std::span<const float> text_embeds;
   int hidden = 0;
@@ -141,7 +145,8 @@ struct StatisticsRequest {
   bool mean_text_to_vision = false;  // StepInputs::mean_text_to_vision
   bool layer_entropies = false;      // StepInputs::layer_entropies
   std::vector<int> layers;           // StepInputs::layer_text_to_vision, ascending, mapped
-  bool input_embeddings = false;     // StepInputs::visual_embeds / text_embeds (current step)
+  bool input_embeddings = false;     // StepInputs::visual_embeds / text_embeds: kCurrentStep
+                                     // this step's (in-step), kPreviousStep the last step's
 };
 StatisticsRequest RequiredStatistics(PolicyKind kind, const PolicyParams& params, int num_layers);
 // The `layers` of RequiredStatistics.
@@ -151,8 +156,9 @@ std::vector<int> RequiredAttentionLayers(PolicyKind kind, const PolicyParams& pa
 // The plan for one step. Reuse policies (t >= 1 and a previous frame): static set (B.3) minus
 // the important set (eq. 8, or VLA-Cache's top-120) -> reuse set -> reuse layers (see
 // PolicyParams::layer_adaptive); an empty reuse set gives a full plan. FastV / SparseVLM: plan
-// with in-step stages (kCurrentStep; also at t = 0, they are single-frame methods) or with the
-// drops already applied from the previous step's matrices (kPreviousStep; full at t = 0).
+// with in-step stages (kCurrentStep; also at t = 0, they are single-frame methods; SparseVLM
+// without embeddings leaves its raters pending) or with the drops already applied from the
+// previous step's matrices (kPreviousStep; full at t = 0).
 // Errors: invalid params, missing or mis-sized inputs the policy needs.
 absl::StatusOr<TokenPlan> MakeTokenPlan(PolicyKind kind, const PolicyParams& params,
                                         const StepInputs& inputs);

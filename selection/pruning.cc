@@ -9,7 +9,30 @@
 
 namespace vla::selection {
 
+absl::Status ApplyInStepRaters(std::span<const float> visual_embeds,
+                               std::span<const float> text_embeds, int num_text, int hidden,
+                               TokenPlan& plan) {
+  if (!plan.raters_pending) {
+    return absl::FailedPreconditionError("ApplyInStepRaters: the plan has no pending raters");
+  }
+  if (hidden < 1 || num_text < 1 ||
+      visual_embeds.size() != static_cast<std::size_t>(kNumVisualTokens) * hidden ||
+      text_embeds.size() != static_cast<std::size_t>(num_text) * hidden) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "ApplyInStepRaters: need 256 x hidden visual and num_text x hidden text embeddings with "
+        "hidden, num_text >= 1; got hidden ", hidden, ", num_text ", num_text, ", visual ",
+        visual_embeds.size(), ", text ", text_embeds.size(), " floats"));
+  }
+  plan.decision_rows = SparseVlmRaters(visual_embeds, text_embeds, num_text, hidden);
+  plan.raters_pending = false;
+  return absl::OkStatus();
+}
+
 absl::Status ApplyInStepDecision(int layer, std::span<const float> attention, TokenPlan& plan) {
+  if (plan.raters_pending) {
+    return absl::FailedPreconditionError(
+        "ApplyInStepDecision: the SparseVLM raters are still pending (ApplyInStepRaters first)");
+  }
   const std::size_t rows = plan.decision_rows.size();
   if (rows == 0 || attention.size() != rows * kNumVisualTokens) {
     return absl::InvalidArgumentError(

@@ -1,12 +1,15 @@
 // In-step pruning (FastV C.1, SparseVLM C.2): the visual tokens to drop are ranked by the
 // attention of the step being computed, so the decision is taken inside the prefill.
 //
-// Engine protocol: MakeTokenPlan returns a plan with `stages` and `decision_rows`. While running
-// the prefill, after computing decoder layer l for which some stage has decision_layer == l, the
-// engine computes, for each text row in plan.decision_rows (LLM position 257 + row), that
-// layer's attention probabilities (softmax of QK^T/sqrt(head_dim) over all keys the row sees,
-// causal, dropped keys excluded), averaged over heads, keeps the 256 visual columns, and calls
-// ApplyInStepDecision. From layer l + 1 on it leaves out every token the plan now marks kDrop.
+// Engine protocol: MakeTokenPlan returns a plan with `stages` and `decision_rows`. If
+// plan.raters_pending (SparseVLM without embeddings up front), the engine first calls
+// ApplyInStepRaters with this step's input embeddings, once they are assembled (before layer 0).
+// While running the prefill, after computing decoder layer l for which some stage has
+// decision_layer == l, the engine computes, for each text row in plan.decision_rows (LLM
+// position 257 + row), that layer's attention probabilities (softmax of QK^T/sqrt(head_dim)
+// over all keys the row sees, causal, dropped keys excluded), averaged over heads, keeps the
+// 256 visual columns, and calls ApplyInStepDecision. From layer l + 1 on it leaves out every
+// token the plan now marks kDrop.
 #pragma once
 
 #include <span>
@@ -23,6 +26,13 @@ namespace vla::selection {
 // among the tokens still computed, the top `keep` (ties to the lower index) stay and the others
 // become kDrop from the stage's drop_layer. Errors: no pending stage at `layer`, wrong size.
 absl::Status ApplyInStepDecision(int layer, std::span<const float> attention, TokenPlan& plan);
+
+// Sets plan.decision_rows to SparseVlmRaters(visual_embeds, text_embeds, num_text, hidden) and
+// clears plan.raters_pending. Errors: no raters pending, sizes that do not match
+// 256 x hidden / num_text x hidden (hidden, num_text >= 1).
+absl::Status ApplyInStepRaters(std::span<const float> visual_embeds,
+                               std::span<const float> text_embeds, int num_text, int hidden,
+                               TokenPlan& plan);
 
 // FastV (C.1): one stage deciding on layer K-1's attention of the last prompt token and
 // dropping floor(drop_ratio * 256) visual tokens from layer K; with K mapped by MapLayer.

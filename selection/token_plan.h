@@ -81,6 +81,9 @@ struct TokenPlan {
   // Text rows (0-based within the |W| text positions, i.e. LLM position 257 + row) whose
   // attention the stages read, in the row order ApplyInStepDecision expects.
   std::vector<int> decision_rows;
+  // SparseVLM in-step: decision_rows are the raters of this step's input embeddings, still to
+  // be set by ApplyInStepRaters (pruning.h) before the first stage is applied.
+  bool raters_pending = false;
 
   PlanDiagnostics diagnostics;
 

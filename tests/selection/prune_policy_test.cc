@@ -183,6 +183,59 @@ TEST_F(SparseVlmTest, ScoreIsTheMeanOverRaterRows) {
   }
 }
 
+TEST_F(SparseVlmTest, InStepWithoutEmbeddingsLeavesTheRatersToTheEngine) {
+  in_.visual_embeds = {};
+  in_.text_embeds = {};
+  absl::StatusOr<TokenPlan> plan = MakeTokenPlan(PolicyKind::kSparseVlm, PolicyParams{}, in_);
+  ASSERT_TRUE(plan.ok()) << plan.status();
+  EXPECT_TRUE(plan->raters_pending);
+  EXPECT_TRUE(plan->decision_rows.empty());
+  EXPECT_EQ(plan->stages.size(), 3u);
+  EXPECT_FALSE(plan->IsFull());
+  // A decision before the raters is refused; the engine supplies them first.
+  EXPECT_EQ(ApplyInStepDecision(2, Rows(2, [](int i) { return i; }), *plan).code(),
+            absl::StatusCode::kFailedPrecondition);
+  EXPECT_EQ(ApplyInStepRaters(visual_, text_, 3, 3, *plan).code(),
+            absl::StatusCode::kInvalidArgument);  // hidden 3 does not match the sizes
+  ASSERT_TRUE(ApplyInStepRaters(visual_, text_, 3, 2, *plan).ok());
+  EXPECT_FALSE(plan->raters_pending);
+  EXPECT_THAT(plan->decision_rows, ElementsAre(0, 1));  // as SparseVlmRaters (HandComputed)
+  EXPECT_EQ(ApplyInStepRaters(visual_, text_, 3, 2, *plan).code(),
+            absl::StatusCode::kFailedPrecondition);  // once only
+  ASSERT_TRUE(ApplyInStepDecision(2, Rows(2, [](int i) { return i; }), *plan).ok());
+  EXPECT_EQ(plan->NumSkippedAt(3, SkipMode::kDrop), 256 - 133);
+}
+
+TEST_F(SparseVlmTest, PreviousStepVariantIsFullAtTZeroAndUsesTheLastStepsEmbeddings) {
+  PolicyParams p;
+  p.prune_attention = PruneAttention::kPreviousStep;
+  in_.t = 0;
+  in_.visual_embeds = {};  // nothing captured yet
+  in_.text_embeds = {};
+  absl::StatusOr<TokenPlan> plan = MakeTokenPlan(PolicyKind::kSparseVlm, p, in_);
+  ASSERT_TRUE(plan.ok()) << plan.status();
+  EXPECT_TRUE(plan->IsFull());
+  // t = 1: the raters from the (last step's) embeddings rank by the last step's attention.
+  in_.t = 1;
+  in_.visual_embeds = visual_;
+  in_.text_embeds = text_;
+  const std::vector<float> layer2 = Rows(3, [](int i) { return i; });  // all 3 text rows
+  const std::vector<float> later = Rows(3, [](int i) { return i; });
+  in_.layer_text_to_vision = {{2, layer2}, {6, later}, {15, later}};
+  plan = MakeTokenPlan(PolicyKind::kSparseVlm, p, in_);
+  ASSERT_TRUE(plan.ok()) << plan.status();
+  EXPECT_THAT(plan->decision_rows, ElementsAre(0, 1));
+  EXPECT_FALSE(plan->raters_pending);
+  for (const PruneStage& s : plan->stages) EXPECT_TRUE(s.applied);
+  EXPECT_EQ(256 - plan->NumSkipped(), 49);
+  for (int i = 0; i < 256; ++i) EXPECT_EQ(plan->skip_from[i] == kNever, i >= 207) << i;
+  // Missing embeddings at t >= 1 are an error naming them.
+  in_.visual_embeds = {};
+  absl::Status s = MakeTokenPlan(PolicyKind::kSparseVlm, p, in_).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(std::string(s.message()), HasSubstr("input embeddings"));
+}
+
 TEST_F(SparseVlmTest, SmallModelAndMissingEmbeddings) {
   in_.num_layers = 4;
   absl::StatusOr<TokenPlan> plan = MakeTokenPlan(PolicyKind::kSparseVlm, PolicyParams{}, in_);
