@@ -8,6 +8,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "selection/token_plan.h"
+#include "server/step_planner.h"
 
 namespace vla::server {
 namespace {
@@ -43,14 +44,8 @@ struct EngineWorker::SessionRecord {
   EpisodeConfig config;
   SessionState state = SessionState::kCreated;
   std::unique_ptr<openvla::Session> engine;
-  int next_t = 0;
-  bool force_full = false;  // the cache may be inconsistent (a failed step): recompute fully
+  ReuseState reuse;  // next_t, previous frame and statistics (step_planner.h)
   std::optional<StepReply> last_reply;
-  openvla::RgbImage prev_frame;
-  bool have_prev = false;
-  openvla::AttentionStats prev_stats;
-  std::vector<double> prev_entropies;
-  std::array<int, 256> reuse_age{};
   Clock::time_point last_used;
   // Episode summary.
   double sum_reuse_ratio = 0, sum_prefill = 0, sum_full = 0, sum_ms = 0;
@@ -70,9 +65,7 @@ struct EngineWorker::Job {
   // Filled while a step runs.
   SessionRecord* record = nullptr;
   std::unique_ptr<SessionRecord> temp;  // Predict: a session for this call only
-  selection::TokenPlan plan;
-  openvla::ReusePlan reuse;
-  openvla::AttentionCapture capture;
+  StepPlan plan;
   double selection_ms = 0;
   double queue_ms = 0;
 
@@ -88,7 +81,32 @@ struct EngineWorker::Job {
 
 EngineWorker::EngineWorker(WorkerOptions options, std::unique_ptr<openvla::Pipeline> pipeline,
                            Metrics* metrics)
-    : options_(options), pipeline_(std::move(pipeline)), metrics_(metrics) {}
+    : options_(options), pipeline_(std::move(pipeline)), metrics_(metrics) {
+  // SparseVLM's previous-step raters read the prefill's input embeddings, which the engine
+  // exposes only through its named-intermediate hook (model.h DumpFn, "llm.inputs_embeds":
+  // [BOS | 256 visual | text] of every item of the batch, in batch order).
+  // Rows per item: the prompt, plus the draft a kVerifyInPrefill session feeds along
+  // (pipeline.cc); if the rows do not add up, nothing is captured (the next SparseVLM plan then
+  // reports the missing embeddings instead of reading another item's rows).
+  pipeline_->model().set_dump([this](std::string_view name, const Tensor& t) {
+    if (name != "llm.inputs_embeds" || embed_capture_.empty()) return;
+    int64_t total = 0;
+    for (const EmbedCapture& c : embed_capture_) total += c.rows;
+    if (total != t.rows()) return;
+    std::vector<float> host(static_cast<size_t>(t.numel()));
+    if (!pipeline_->model().backend()->Download(t, host).ok()) return;
+    const int64_t d = t.cols();
+    int64_t row = 0;
+    for (EmbedCapture& c : embed_capture_) {
+      if (c.want) {
+        const float* base = host.data() + row * d;
+        c.visual.assign(base + d, base + (1 + openvla::kNumVisualTokens) * d);
+        c.text.assign(base + (1 + openvla::kNumVisualTokens) * d, base + c.prompt_length * d);
+      }
+      row += c.rows;
+    }
+  });
+}
 
 EngineWorker::~EngineWorker() { Stop(); }
 
@@ -256,10 +274,10 @@ void EngineWorker::RunEnd(Job& job) {
   SessionRecord& r = *it->second;
   EndReply reply;
   reply.session_id = r.id;
-  reply.steps = r.next_t;
-  if (r.next_t > 0) {
-    reply.mean_reuse_ratio = r.sum_reuse_ratio / r.next_t;
-    reply.mean_step_ms = r.sum_ms / r.next_t;
+  reply.steps = r.reuse.next_t;
+  if (r.reuse.next_t > 0) {
+    reply.mean_reuse_ratio = r.sum_reuse_ratio / r.reuse.next_t;
+    reply.mean_step_ms = r.sum_ms / r.reuse.next_t;
   }
   reply.total_prefill_flops = r.sum_prefill;
   reply.total_full_prefill_flops = r.sum_full;
@@ -294,7 +312,7 @@ void EngineWorker::UpdateGauges() {
 
 void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
   const auto t_start = Clock::now();
-  const int num_layers = pipeline_->info().llm_layers;
+  const openvla::ModelInfo& info = pipeline_->info();
   std::vector<Job*> ready;
   for (Job* job : jobs) {
     job->queue_ms = MsBetween(job->received, t_start);
@@ -323,56 +341,33 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
         job->Fail(absl::FailedPreconditionError(absl::StrCat("session ", rec->id, " has ended")));
         continue;
       }
-      if (rec->last_reply && job->timestep == rec->next_t - 1) {
+      const int next_t = rec->reuse.next_t;
+      if (rec->last_reply && job->timestep == next_t - 1) {
         job->step_done(*rec->last_reply);  // a retry: the stored reply, unchanged
         continue;
       }
-      if (job->timestep != rec->next_t) {
+      if (job->timestep != next_t) {
         job->Fail(absl::FailedPreconditionError(absl::StrCat(
-            "timestep ", job->timestep, " out of order: session ", rec->id, " expects ",
-            rec->next_t, rec->next_t > 0 ? absl::StrCat(" (or ", rec->next_t - 1, " to retry)") : "")));
+            "timestep ", job->timestep, " out of order: session ", rec->id, " expects ", next_t,
+            next_t > 0 ? absl::StrCat(" (or ", next_t - 1, " to retry)") : "")));
         continue;
       }
     }
     job->record = rec;
     // Selection: pure functions over the frames and the previous step's statistics.
     const auto t_sel = Clock::now();
-    const EpisodeConfig& cfg = rec->config;
-    selection::StepInputs in;
-    in.t = rec->force_full ? 0 : rec->next_t;
-    if (rec->have_prev) in.prev_rgb = rec->prev_frame.pixels;
-    in.cur_rgb = job->frame.pixels;
-    in.num_layers = num_layers;
-    in.num_text = rec->engine->prompt_length - 1 - openvla::kNumVisualTokens;
-    in.mean_text_to_vision = rec->prev_stats.text_to_vision_mean;
-    for (size_t i = 0; i < rec->prev_stats.layers.size(); ++i) {
-      in.layer_text_to_vision.push_back({rec->prev_stats.layers[i], rec->prev_stats.layer_text_to_vision[i]});
-    }
-    in.layer_entropies = rec->prev_entropies;
-    auto plan = selection::MakeTokenPlan(cfg.policy, cfg.params, in);
+    const PlanShape shape{info.llm_layers,
+                          rec->engine->prompt_length - 1 - openvla::kNumVisualTokens,
+                          info.llm_hidden};
+    absl::StatusOr<StepPlan> plan = PlanStep(rec->config, rec->reuse, job->frame, shape);
     if (!plan.ok()) {
-      job->Fail(absl::InternalError(absl::StrCat("selection failed: ", plan.status().message())));
+      job->Fail(absl::Status(plan.status().code() == absl::StatusCode::kUnimplemented
+                                 ? absl::StatusCode::kUnimplemented
+                                 : absl::StatusCode::kInternal,
+                             absl::StrCat("selection failed: ", plan.status().message())));
       continue;
     }
-    job->plan = std::move(*plan);
-    // Staleness cap: a token reused for max_reuse_age consecutive steps is recomputed.
-    if (cfg.max_reuse_age > 0) {
-      for (int i = 0; i < 256; ++i) {
-        if (job->plan.skip_from[i] != selection::kNever &&
-            job->plan.mode[i] == selection::SkipMode::kReuse && rec->reuse_age[i] >= cfg.max_reuse_age) {
-          job->plan.skip_from[i] = selection::kNever;
-        }
-      }
-    }
-    if (!job->plan.IsFull() || job->plan.NumSkipped() > 0) {
-      job->reuse.stop_layer.assign(job->plan.skip_from.begin(), job->plan.skip_from.end());
-      job->reuse.drop.resize(256);
-      for (int i = 0; i < 256; ++i) job->reuse.drop[i] = job->plan.mode[i] == selection::SkipMode::kDrop;
-    }
-    const auto req = selection::RequiredStatistics(cfg.policy, cfg.params, num_layers);
-    job->capture.text_to_vision_mean = req.mean_text_to_vision;
-    job->capture.layers = req.layers;
-    job->capture.layer_entropy = req.layer_entropies;
+    job->plan = *std::move(plan);
     job->selection_ms = MsBetween(t_sel, Clock::now());
     ready.push_back(job);
   }
@@ -380,16 +375,30 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
 
   std::vector<openvla::StepInput> inputs(ready.size());
   std::vector<openvla::StepResult> results(ready.size());
+  embed_capture_.clear();
+  bool any_capture = false;
   for (size_t i = 0; i < ready.size(); ++i) {
     inputs[i].session = ready[i]->record->engine.get();
     inputs[i].rgb224 = &ready[i]->frame;
-    inputs[i].plan = ready[i]->reuse.empty() ? nullptr : &ready[i]->reuse;
-    inputs[i].capture = &ready[i]->capture;
+    inputs[i].plan = ready[i]->plan.reuse.empty() ? nullptr : &ready[i]->plan.reuse;
+    inputs[i].capture = &ready[i]->plan.capture;
+    const bool want = ready[i]->kind == Job::kStep && ready[i]->plan.capture_embeddings;
+    any_capture = any_capture || want;
+    const openvla::Session& session = *ready[i]->record->engine;
+    const bool draft_rows = session.decode_mode == openvla::DecodeMode::kVerifyInPrefill &&
+                            static_cast<int>(session.previous_tokens.size()) ==
+                                openvla::kActionTokens;
+    embed_capture_.push_back(EmbedCapture{
+        want, session.prompt_length,
+        session.prompt_length + (draft_rows ? openvla::kActionTokens - 1 : 0), {}, {}});
   }
+  if (!any_capture) embed_capture_.clear();
   absl::Status s = pipeline_->Step(inputs, results);
+  std::vector<EmbedCapture> captured = std::move(embed_capture_);
+  embed_capture_.clear();
   if (!s.ok()) {
     for (Job* job : ready) {
-      job->record->force_full = true;  // the KV cache may be partly overwritten
+      MarkStepFailed(job->record->reuse);  // the KV cache may be partly overwritten
       job->Fail(s);
     }
     return;
@@ -399,6 +408,7 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
     Job& job = *ready[i];
     SessionRecord& rec = *job.record;
     const openvla::StepResult& r = results[i];
+    const selection::TokenPlan& plan = job.plan.plan;
     StepReply reply;
     reply.session_id = rec.id;
     reply.timestep = job.timestep;
@@ -406,14 +416,12 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
       reply.action[k] = static_cast<float>(r.action[k]);
       reply.tokens[k] = r.tokens[k];
     }
-    for (int t = 0; t < 256; ++t) {
-      if (job.plan.skip_from[t] != selection::kNever) reply.reused_indices.push_back(t);
-    }
+    reply.reused_indices = SkippedTokens(plan);
     reply.reused = static_cast<int>(reply.reused_indices.size());
     reply.recomputed = 256 - reply.reused;
-    reply.important_indices = job.plan.diagnostics.important_set;
+    reply.important_indices = plan.diagnostics.important_set;
     std::sort(reply.important_indices.begin(), reply.important_indices.end());
-    reply.static_indices = job.plan.diagnostics.static_set;
+    reply.static_indices = plan.diagnostics.static_set;
     std::sort(reply.static_indices.begin(), reply.static_indices.end());
     reply.important = static_cast<int>(reply.important_indices.size());
     reply.static_count = static_cast<int>(reply.static_indices.size());
@@ -433,18 +441,14 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
                             reply.recomputed, reply.prefill_flops);
     }
     if (job.kind == Job::kStep) {
-      for (int t = 0; t < 256; ++t) {
-        const bool reused = job.plan.skip_from[t] != selection::kNever &&
-                            job.plan.mode[t] == selection::SkipMode::kReuse;
-        rec.reuse_age[t] = reused ? rec.reuse_age[t] + 1 : 0;
+      std::vector<float> visual, text;
+      if (i < captured.size()) {
+        visual = std::move(captured[i].visual);
+        text = std::move(captured[i].text);
       }
-      rec.prev_frame = std::move(job.frame);
-      rec.have_prev = true;
-      rec.prev_stats = r.stats;
-      rec.prev_entropies.assign(r.stats.layer_entropy.begin(), r.stats.layer_entropy.end());
-      rec.next_t++;
+      CommitStep(job.plan, r, std::move(job.frame), std::move(visual), std::move(text),
+                 rec.reuse);
       rec.state = SessionState::kRunning;
-      rec.force_full = false;
       rec.sum_reuse_ratio += reply.reused / 256.0;
       rec.sum_prefill += reply.prefill_flops;
       rec.sum_full += reply.full_prefill_flops;

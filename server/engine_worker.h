@@ -11,7 +11,10 @@
 #include <functional>
 #include <memory>
 #include <mutex>
+#include <map>
+#include <string>
 #include <thread>
+#include <vector>
 
 #include "absl/status/statusor.h"
 #include "engine/openvla/pipeline.h"
@@ -74,6 +77,15 @@ class EngineWorker {
   // Engine-thread state.
   std::map<std::string, std::unique_ptr<SessionRecord>> sessions_;
   std::map<std::string, Clock::time_point> expired_;  // recently expired ids, for the message
+  // Input embeddings captured during the running Pipeline::Step, one entry per batch item
+  // (empty when no item wants them).
+  struct EmbedCapture {
+    bool want = false;
+    int prompt_length = 0;
+    int rows = 0;  // rows of the item in the prefill's input (prompt + any draft)
+    std::vector<float> visual, text;
+  };
+  std::vector<EmbedCapture> embed_capture_;
 };
 
 // 32 lowercase hex characters from a cryptographically seeded generator.

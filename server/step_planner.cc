@@ -1,0 +1,103 @@
+#include "server/step_planner.h"
+
+#include <utility>
+
+namespace vla::server {
+
+absl::StatusOr<StepPlan> PlanStep(const EpisodeConfig& config, const ReuseState& state,
+                                  const openvla::RgbImage& frame, const PlanShape& shape) {
+  selection::StepInputs in;
+  in.t = state.force_full ? 0 : state.next_t;
+  if (state.have_prev) in.prev_rgb = state.prev_frame.pixels;
+  in.cur_rgb = frame.pixels;
+  in.num_layers = shape.num_layers;
+  in.num_text = shape.num_text;
+  in.mean_text_to_vision = state.prev_stats.text_to_vision_mean;
+  for (size_t i = 0;
+       i < state.prev_stats.layers.size() && i < state.prev_stats.layer_text_to_vision.size();
+       ++i) {
+    in.layer_text_to_vision.push_back(
+        {state.prev_stats.layers[i], state.prev_stats.layer_text_to_vision[i]});
+  }
+  in.layer_entropies = state.prev_entropies;
+  if (!state.prev_visual_embeds.empty() || !state.prev_text_embeds.empty()) {
+    in.visual_embeds = state.prev_visual_embeds;
+    in.text_embeds = state.prev_text_embeds;
+    in.hidden = shape.hidden;
+  }
+  absl::StatusOr<selection::TokenPlan> plan =
+      selection::MakeTokenPlan(config.policy, config.params, in);
+  if (!plan.ok()) return plan.status();
+
+  StepPlan out;
+  out.plan = *std::move(plan);
+  // Staleness cap: a token reused for max_reuse_age consecutive steps is recomputed.
+  if (config.max_reuse_age > 0) {
+    for (int i = 0; i < openvla::kNumVisualTokens; ++i) {
+      if (out.plan.skip_from[i] != selection::kNever &&
+          out.plan.mode[i] == selection::SkipMode::kReuse &&
+          state.reuse_age[i] >= config.max_reuse_age) {
+        out.plan.skip_from[i] = selection::kNever;
+      }
+    }
+  }
+  // In-step stages (PruneAttention::kCurrentStep) need the engine to decide inside the
+  // prefill, which it does not do yet; the service asks for kPreviousStep (policy_service.cc).
+  // Refuse instead of silently running a full prefill.
+  bool pending = out.plan.raters_pending;
+  for (const selection::PruneStage& s : out.plan.stages) pending = pending || !s.applied;
+  if (pending) {
+    return absl::UnimplementedError(
+        "in-step pruning (prune_attention = current step) is not supported by the engine yet; "
+        "use the previous-step variant");
+  }
+  if (out.plan.NumSkipped() > 0) {
+    out.reuse.stop_layer.assign(out.plan.skip_from.begin(), out.plan.skip_from.end());
+    out.reuse.drop.resize(openvla::kNumVisualTokens);
+    for (int i = 0; i < openvla::kNumVisualTokens; ++i) {
+      out.reuse.drop[i] = out.plan.mode[i] == selection::SkipMode::kDrop;
+    }
+  }
+  const selection::StatisticsRequest req =
+      selection::RequiredStatistics(config.policy, config.params, shape.num_layers);
+  out.capture.text_to_vision_mean = req.mean_text_to_vision;
+  out.capture.layers = req.layers;
+  out.capture.layer_entropy = req.layer_entropies;
+  out.capture_embeddings = req.input_embeddings;
+  return out;
+}
+
+void CommitStep(const StepPlan& plan, const openvla::StepResult& result, openvla::RgbImage frame,
+                std::vector<float> visual_embeds, std::vector<float> text_embeds,
+                ReuseState& state) {
+  for (int i = 0; i < openvla::kNumVisualTokens; ++i) {
+    const bool reused = plan.plan.skip_from[i] != selection::kNever &&
+                        plan.plan.mode[i] == selection::SkipMode::kReuse;
+    state.reuse_age[i] = reused ? state.reuse_age[i] + 1 : 0;
+  }
+  state.prev_frame = std::move(frame);
+  state.have_prev = true;
+  state.prev_stats = result.stats;
+  state.prev_entropies.assign(result.stats.layer_entropy.begin(), result.stats.layer_entropy.end());
+  if (plan.capture_embeddings) {
+    state.prev_visual_embeds = std::move(visual_embeds);
+    state.prev_text_embeds = std::move(text_embeds);
+  } else {
+    state.prev_visual_embeds.clear();
+    state.prev_text_embeds.clear();
+  }
+  state.next_t++;
+  state.force_full = false;
+}
+
+void MarkStepFailed(ReuseState& state) { state.force_full = true; }
+
+std::vector<int> SkippedTokens(const selection::TokenPlan& plan) {
+  std::vector<int> out;
+  for (int i = 0; i < openvla::kNumVisualTokens; ++i) {
+    if (plan.skip_from[i] != selection::kNever) out.push_back(i);
+  }
+  return out;
+}
+
+}  // namespace vla::server

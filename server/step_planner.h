@@ -1,0 +1,77 @@
+// The reuse side of one Step, shared by the engine worker and the tests: what a session keeps
+// between steps (ReuseState), how a step's plan is made from it (PlanStep), and how the state
+// moves on once the engine ran the step (CommitStep) or failed it (MarkStepFailed). Pure
+// functions over plain structs: no gRPC, no threads, no backend calls.
+//
+// Invariants the worker relies on (and tests/server/reuse_exactness_test.cc checks):
+//   - the state changes only in CommitStep / MarkStepFailed, so a step that fails before the
+//     engine runs (selection error) or a retried timestep leaves it as it was;
+//   - after MarkStepFailed the next plan is a full prefill (the KV cache may be partly
+//     overwritten), so no reused K/V can come from a step that did not complete;
+//   - prev_frame is the frame of the last committed step, the one the cache holds K/V for.
+#pragma once
+
+#include <array>
+#include <string_view>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "engine/openvla/pipeline.h"
+#include "engine/openvla/reuse_plan.h"
+#include "selection/policy.h"
+#include "selection/token_plan.h"
+#include "server/episode_types.h"
+
+namespace vla::server {
+
+struct ReuseState {
+  int next_t = 0;           // the timestep the next new Step carries (= committed steps)
+  bool force_full = false;  // the KV cache may be inconsistent (a failed step): recompute fully
+  openvla::RgbImage prev_frame;  // 224x224 frame of the last committed step
+  bool have_prev = false;
+  openvla::AttentionStats prev_stats;  // the last committed step's captured statistics
+  std::vector<double> prev_entropies;  // its per-layer entropies (layer-adaptive reuse)
+  std::array<int, openvla::kNumVisualTokens> reuse_age{};  // consecutive steps reused
+  // SparseVLM, previous-step variant: the last committed step's input embeddings (visual
+  // 256 x hidden, text |W| x hidden); empty until a step captured them.
+  std::vector<float> prev_visual_embeds, prev_text_embeds;
+};
+
+// Sizes of the model and prompt a plan is made for.
+struct PlanShape {
+  int num_layers = 0;  // decoder layers
+  int num_text = 0;    // |W| = prompt length - 257
+  int hidden = 0;      // LLM hidden size
+};
+
+struct StepPlan {
+  selection::TokenPlan plan;          // what selection decided (diagnostics included)
+  openvla::ReusePlan reuse;           // the engine's form of `plan`; empty: full prefill
+  openvla::AttentionCapture capture;  // statistics the next step's plan reads
+  bool capture_embeddings = false;    // the worker must keep this step's input embeddings
+};
+
+// The plan of the step at timestep state.next_t on `frame` (224x224). t = 0 (also after a
+// failed step) and the first frame give a full prefill for every cross-frame policy. The
+// staleness cap (config.max_reuse_age > 0) recomputes tokens reused that many steps in a row.
+// Errors: the selection module's (invalid params, missing statistics); UNIMPLEMENTED for a
+// plan with in-step pruning stages (the engine cannot run them yet).
+absl::StatusOr<StepPlan> PlanStep(const EpisodeConfig& config, const ReuseState& state,
+                                  const openvla::RgbImage& frame, const PlanShape& shape);
+
+// After the engine ran `plan` on `frame` and produced `result`: the frame, statistics and
+// reuse ages move into `state`, next_t advances and force_full clears. `visual_embeds` /
+// `text_embeds` are this step's input embeddings when plan.capture_embeddings (else ignored).
+void CommitStep(const StepPlan& plan, const openvla::StepResult& result, openvla::RgbImage frame,
+                std::vector<float> visual_embeds, std::vector<float> text_embeds,
+                ReuseState& state);
+
+// After the engine failed a step: the cache may be partly overwritten, so the next step runs
+// full. Nothing else changes (the same timestep is expected again).
+void MarkStepFailed(ReuseState& state);
+
+// Visual token indices (ascending) that `plan` skips in at least one layer (reused or
+// dropped): the reply's reused_indices.
+std::vector<int> SkippedTokens(const selection::TokenPlan& plan);
+
+}  // namespace vla::server

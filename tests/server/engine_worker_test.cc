@@ -1,0 +1,191 @@
+// The engine worker's session bookkeeping around reuse, in process (no gRPC): a retried
+// timestep, a step that fails in selection and a step the engine fails leave no stale state
+// behind, and every policy runs whole episodes.
+#include "server/engine_worker.h"
+
+#include <gtest/gtest.h>
+
+#include <future>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "clients/synthetic_episode.h"
+#include "engine/backend.h"
+#include "engine/openvla/pipeline.h"
+
+namespace vla::server {
+namespace {
+
+using selection::PolicyKind;
+
+constexpr char kInstruction[] = "pick up the black bowl and place it on the plate";
+
+openvla::RgbImage Frame(int step, int side = 224) {
+  const cv::Mat m = clients::SyntheticFrame(step, side, side);
+  openvla::RgbImage im;
+  im.width = m.cols;
+  im.height = m.rows;
+  im.pixels.assign(m.data, m.data + m.total() * 3);
+  return im;
+}
+
+template <typename T>
+struct Pending {
+  std::promise<absl::StatusOr<T>> promise;
+  std::future<absl::StatusOr<T>> future = promise.get_future();
+  EngineWorker::Callback<T> Callback() {
+    return [this](absl::StatusOr<T> r) { promise.set_value(std::move(r)); };
+  }
+  absl::StatusOr<T> Get() { return future.get(); }
+};
+
+class EngineWorkerTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    openvla::PipelineOptions o;
+    o.model_dir = VLA_DEFAULT_MODEL_DIR;
+    o.kv_budget_bytes = 1LL << 30;
+    auto p = openvla::Pipeline::Create(o, MakeCpuBackend());
+    ASSERT_TRUE(p.ok()) << p.status() << " (build the vla_tiny_model target)";
+    worker_ = std::make_unique<EngineWorker>(WorkerOptions{}, std::move(*p), nullptr);
+  }
+  void TearDown() override { worker_.reset(); }
+
+  EpisodeConfig Config(PolicyKind kind, const std::string& id) {
+    EpisodeConfig c;
+    c.instruction = kInstruction;
+    c.unnorm_key = "bridge_orig";
+    c.session_id = id;
+    c.policy = kind;
+    if (kind == PolicyKind::kFastV || kind == PolicyKind::kSparseVlm) {
+      c.params.prune_attention = selection::PruneAttention::kPreviousStep;  // as the service
+    }
+    return c;
+  }
+
+  // Submits (does not wait).
+  std::unique_ptr<Pending<StepReply>> Submit(const std::string& id, int t,
+                                             openvla::RgbImage frame) {
+    auto p = std::make_unique<Pending<StepReply>>();
+    worker_->SubmitStep(id, t, std::move(frame), 0.0, EngineWorker::Clock::now(), p->Callback());
+    return p;
+  }
+  absl::StatusOr<StepReply> Step(const std::string& id, int t, openvla::RgbImage frame) {
+    return Submit(id, t, std::move(frame))->Get();
+  }
+  void Start(const EpisodeConfig& c) {
+    Pending<StartReply> p;
+    worker_->SubmitStart(c, p.Callback());
+    absl::StatusOr<StartReply> r = p.Get();
+    ASSERT_TRUE(r.ok()) << r.status();
+  }
+
+  std::unique_ptr<EngineWorker> worker_;
+};
+
+const std::string kA = "aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa";
+const std::string kB = "bbbbbbbbbbbbbbbbbbbbbbbbbbbbbbbb";
+
+void ExpectSameStep(const StepReply& a, const StepReply& b) {
+  EXPECT_EQ(a.tokens, b.tokens);
+  EXPECT_EQ(a.reused_indices, b.reused_indices);
+  EXPECT_EQ(a.static_indices, b.static_indices);
+  EXPECT_EQ(a.important_indices, b.important_indices);
+  EXPECT_EQ(a.prefill_flops, b.prefill_flops);
+}
+
+TEST_F(EngineWorkerTest, RetryAndSelectionFailureLeaveTheSessionAsItWas) {
+  worker_->Start();
+  Start(Config(PolicyKind::kInfoEntropy, kA));
+  Start(Config(PolicyKind::kInfoEntropy, kB));
+  // B: the reference episode, straight through.
+  std::vector<StepReply> ref;
+  for (int t = 0; t < 4; ++t) {
+    absl::StatusOr<StepReply> r = Step(kB, t, Frame(t));
+    ASSERT_TRUE(r.ok()) << r.status();
+    ref.push_back(*r);
+  }
+  EXPECT_GT(ref[2].reused, 0);
+  // A: t = 1 retried with another frame; t = 2 first sent with a frame the selection rejects.
+  ASSERT_TRUE(Step(kA, 0, Frame(0)).ok());
+  absl::StatusOr<StepReply> a1 = Step(kA, 1, Frame(1));
+  ASSERT_TRUE(a1.ok());
+  absl::StatusOr<StepReply> retry = Step(kA, 1, Frame(40));
+  ASSERT_TRUE(retry.ok());
+  ExpectSameStep(*retry, *a1);
+  absl::StatusOr<StepReply> bad = Step(kA, 2, Frame(2, 112));
+  EXPECT_FALSE(bad.ok());
+  EXPECT_NE(std::string(bad.status().message()).find("selection failed"), std::string::npos)
+      << bad.status();
+  for (int t = 2; t < 4; ++t) {
+    absl::StatusOr<StepReply> r = Step(kA, t, Frame(t));
+    ASSERT_TRUE(r.ok()) << r.status();
+    SCOPED_TRACE("t=" + std::to_string(t));
+    ExpectSameStep(*r, ref[t]);
+  }
+}
+
+TEST_F(EngineWorkerTest, AStepTheEngineFailedIsFollowedByAFullStep) {
+  // Queued before the worker starts, so the batches are known: [A0], [A1], [A2 + Predict].
+  // The Predict's 112x112 frame passes selection (policy none) and fails the towers, so the
+  // whole batch fails, A's step 2 with it, after the engine may have written A's cache.
+  Pending<StartReply> started;
+  worker_->SubmitStart(Config(PolicyKind::kInfoEntropy, kA), started.Callback());
+  auto a0 = Submit(kA, 0, Frame(0));
+  auto a1 = Submit(kA, 1, Frame(1));
+  auto a2 = Submit(kA, 2, Frame(2));
+  Pending<StepReply> predict;
+  worker_->SubmitPredict(kInstruction, "bridge_orig", Frame(2, 112), 0.0,
+                         EngineWorker::Clock::now(), predict.Callback());
+  worker_->Start();
+  ASSERT_TRUE(started.Get().ok());
+  ASSERT_TRUE(a0->Get().ok());
+  absl::StatusOr<StepReply> r1 = a1->Get();
+  ASSERT_TRUE(r1.ok());
+  EXPECT_GT(r1->reused, 0);
+  EXPECT_FALSE(predict.Get().ok());
+  absl::StatusOr<StepReply> failed = a2->Get();
+  ASSERT_FALSE(failed.ok()) << "A's step 2 was expected to share the failing batch";
+
+  // Step 2 again: a full prefill, the same tokens as a stateless Predict of that frame.
+  absl::StatusOr<StepReply> r2 = Step(kA, 2, Frame(2));
+  ASSERT_TRUE(r2.ok()) << r2.status();
+  EXPECT_EQ(r2->reused, 0);
+  EXPECT_EQ(r2->prefill_flops, r2->full_prefill_flops);
+  Pending<StepReply> full;
+  worker_->SubmitPredict(kInstruction, "bridge_orig", Frame(2), 0.0, EngineWorker::Clock::now(),
+                         full.Callback());
+  absl::StatusOr<StepReply> f = full.Get();
+  ASSERT_TRUE(f.ok());
+  EXPECT_EQ(r2->tokens, f->tokens);
+  // And reuse resumes.
+  absl::StatusOr<StepReply> r3 = Step(kA, 3, Frame(3));
+  ASSERT_TRUE(r3.ok());
+  EXPECT_GT(r3->reused, 0);
+}
+
+TEST_F(EngineWorkerTest, EveryPolicyRunsAWholeEpisode) {
+  worker_->Start();
+  int i = 0;
+  for (PolicyKind k : selection::kAllPolicyKinds) {
+    SCOPED_TRACE(std::string(selection::PolicyName(k)));
+    const std::string id = std::string(31, 'c') + static_cast<char>('0' + i++);
+    Start(Config(k, id));
+    for (int t = 0; t < 4; ++t) {
+      absl::StatusOr<StepReply> r = Step(id, t, Frame(t));
+      ASSERT_TRUE(r.ok()) << "t=" << t << ": " << r.status();
+      EXPECT_EQ(r->reused + r->recomputed, 256);
+      if (t == 0 || k == PolicyKind::kNone) EXPECT_EQ(r->reused, 0) << "t=" << t;
+      if (t > 0 && k != PolicyKind::kNone) EXPECT_GT(r->reused, 0) << "t=" << t;
+    }
+    Pending<EndReply> end;
+    worker_->SubmitEnd(id, end.Callback());
+    absl::StatusOr<EndReply> e = end.Get();
+    ASSERT_TRUE(e.ok());
+    EXPECT_EQ(e->steps, 4);
+  }
+}
+
+}  // namespace
+}  // namespace vla::server
