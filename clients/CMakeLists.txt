@@ -1,10 +1,13 @@
 # vla_client_lib: everything a client needs (gRPC stub wrapper, frame sources, synthetic
-# episode generator, JSON/table output, episode runner). Code includes "clients/...".
+# episode generator, JSON/table output, episode runner, overlay pictures, policy comparison).
+# Code includes "clients/...".
 add_library(vla_client_lib STATIC
   episode_runner.cc
   frame_source.cc
   output_format.cc
+  overlay.cc
   policy_client.cc
+  policy_compare.cc
   synthetic_episode.cc)
 target_include_directories(vla_client_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/..)
 target_link_libraries(vla_client_lib PUBLIC

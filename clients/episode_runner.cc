@@ -89,6 +89,12 @@ absl::StatusOr<vla::v1::EndEpisodeResponse> RunEpisode(PolicyClient& client, Fra
     }
     summary.Add(*reply);
     if (callbacks.on_step) callbacks.on_step(*reply);
+    if (callbacks.on_step_frame) {
+      if (absl::Status s = callbacks.on_step_frame(req.image(), *reply); !s.ok()) {
+        failure = WithContext(s, absl::StrCat("step t=", t));
+        break;
+      }
+    }
   }
 
   if (options.stream) {

@@ -30,6 +30,10 @@ struct EpisodeCallbacks {
   std::function<void(const vla::v1::StartEpisodeResponse&)> on_start;
   // Called after each step, in timestep order. May be empty.
   std::function<void(const vla::v1::StepResponse&)> on_step;
+  // Called after on_step with the frame that step sent (e.g. for overlay pictures). May be
+  // empty. A non-OK status stops the episode with that error (the session is still ended).
+  std::function<absl::Status(const vla::v1::Image& frame, const vla::v1::StepResponse&)>
+      on_step_frame;
 };
 
 // Runs the episode. Returns the summary: EndEpisode's reply for unary episodes; for streams

@@ -4,10 +4,14 @@
 //   vla-client predict --image=FILE --instruction=TEXT [--unnorm_key=K] [--json]
 //   vla-client episode --frames=DIR|VIDEO|synthetic[:SEED] --instruction=TEXT --steps=N
 //              [--policy=NAME] [--params=k1=40,k2=60,...] [--unnorm_key=K] [--json] [--stream]
+//              [--overlay_dir=DIR]
+//   vla-client compare --frames=DIR|VIDEO|synthetic[:SEED] --instruction=TEXT --steps=N
+//              [--policies=none,infoentropy,...] [--unnorm_key=K] [--json]
 //
 // Exit status: 0 on success, 1 when an RPC or a frame source fails (the gRPC code and message
 // are printed on stderr), 2 on a usage error. With --json, stdout holds only JSON lines.
 #include <cstdio>
+#include <filesystem>
 #include <iostream>
 #include <memory>
 #include <string>
@@ -19,11 +23,14 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
 #include "absl/time/time.h"
 #include "clients/episode_runner.h"
 #include "clients/frame_source.h"
 #include "clients/output_format.h"
+#include "clients/overlay.h"
 #include "clients/policy_client.h"
+#include "clients/policy_compare.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "Server address, HOST:PORT.");
 ABSL_FLAG(double, timeout_s, 60.0, "Deadline of each RPC (and each stream message), seconds.");
@@ -47,6 +54,14 @@ ABSL_FLAG(std::string, encoding, "png",
           "episode: wire format of video and synthetic frames: png, jpeg or raw.");
 ABSL_FLAG(int, width, 224, "episode: synthetic frame width.");
 ABSL_FLAG(int, height, 224, "episode: synthetic frame height.");
+ABSL_FLAG(std::string, overlay_dir, "",
+          "episode: write one PNG per step into this directory (created if needed): the frame "
+          "with its 16x16 patch grid tinted by token role (reused/dropped, important, static, "
+          "recomputed).");
+ABSL_FLAG(std::string, policies,
+          "none,infoentropy,visual_entropy,attention_entropy,static_combined,vla_cache,fastv,"
+          "sparsevlm",
+          "compare: comma-separated policies (none always runs, as the reference).");
 
 namespace vla::clients {
 namespace {
@@ -130,6 +145,15 @@ int RunEpisodeCommand(PolicyClient& client) {
   absl::StatusOr<std::unique_ptr<FrameSource>> frames =
       OpenFrameSource(absl::GetFlag(FLAGS_frames), fo);
   if (!frames.ok()) return Fail(frames.status());
+  const std::string overlay_dir = absl::GetFlag(FLAGS_overlay_dir);
+  if (!overlay_dir.empty()) {
+    std::error_code ec;
+    std::filesystem::create_directories(overlay_dir, ec);
+    if (ec) {
+      return Fail(absl::InvalidArgumentError(
+          absl::StrCat("--overlay_dir ", overlay_dir, ": ", ec.message())));
+    }
+  }
 
   // With --json, stdout carries only the step lines; everything else goes to stderr.
   std::ostream& info_out = json ? std::cerr : std::cout;
@@ -146,12 +170,66 @@ int RunEpisodeCommand(PolicyClient& client) {
       std::cout << StepTableRow(step) << std::endl;
     }
   };
+  if (!overlay_dir.empty()) {
+    cb.on_step_frame = [&](const vla::v1::Image& frame, const vla::v1::StepResponse& step) {
+      return WriteOverlay(overlay_dir, frame, step);
+    };
+  }
   absl::StatusOr<vla::v1::EndEpisodeResponse> summary = RunEpisode(client, **frames, options, cb);
   if (!summary.ok()) return Fail(summary.status());
   info_out << FormatEpisodeSummary(*summary);
+  if (!overlay_dir.empty()) {
+    info_out << "overlay pictures: " << overlay_dir << "/" << OverlayFileName(0) << " ...\n";
+  }
   if (summary->steps() < static_cast<uint32_t>(options.steps)) {
     std::cerr << "vla-client: frames ran out after " << summary->steps() << " of " << options.steps
               << " steps\n";
+  }
+  return kExitOk;
+}
+
+int RunCompareCommand(PolicyClient& client) {
+  CompareOptions options;
+  options.steps = absl::GetFlag(FLAGS_steps);
+  if (options.steps <= 0) return Usage("--steps must be > 0");
+  for (absl::string_view name :
+       absl::StrSplit(absl::GetFlag(FLAGS_policies), ',', absl::SkipWhitespace())) {
+    absl::StatusOr<vla::v1::ReusePolicy> p = ParsePolicyName(name);
+    if (!p.ok()) return Usage(std::string(p.status().message()));
+    options.policies.push_back(*p);
+  }
+  options.start.set_instruction(absl::GetFlag(FLAGS_instruction));
+  options.start.set_unnorm_key(absl::GetFlag(FLAGS_unnorm_key));
+  absl::StatusOr<vla::v1::ReuseParams> params = ParseReuseParams(absl::GetFlag(FLAGS_params));
+  if (!params.ok()) return Usage(std::string(params.status().message()));
+  *options.start.mutable_params() = *params;
+  FrameSourceOptions fo;
+  absl::StatusOr<WireEncoding> encoding = ParseWireEncoding(absl::GetFlag(FLAGS_encoding));
+  if (!encoding.ok()) return Usage(std::string(encoding.status().message()));
+  fo.encoding = *encoding;
+  fo.synthetic_width = absl::GetFlag(FLAGS_width);
+  fo.synthetic_height = absl::GetFlag(FLAGS_height);
+  absl::StatusOr<std::unique_ptr<FrameSource>> frames =
+      OpenFrameSource(absl::GetFlag(FLAGS_frames), fo);
+  if (!frames.ok()) return Fail(frames.status());
+  absl::StatusOr<std::vector<PolicyFigures>> figures = RunComparison(client, **frames, options);
+  if (!figures.ok()) return Fail(figures.status());
+  if (absl::GetFlag(FLAGS_json)) {
+    for (const PolicyFigures& f : *figures) {
+      nlohmann::json j = {{"policy", PolicyName(f.policy)},
+                          {"steps", f.steps},
+                          {"mean_reuse_ratio", f.mean_reuse_ratio},
+                          {"flops_saved", f.flops_saved},
+                          {"mean_prefill_ms", f.mean_prefill_ms},
+                          {"prefill_time_saved", f.prefill_time_saved},
+                          {"token_agreement", f.token_agreement},
+                          {"step_agreement", f.step_agreement}};
+      std::cout << JsonLine(j) << std::endl;
+    }
+  } else {
+    std::cout << "frames " << (*frames)->description() << ", " << (*figures)[0].steps
+              << " steps per policy\n"
+              << FormatComparisonMarkdown(*figures);
   }
   return kExitOk;
 }
@@ -160,17 +238,20 @@ int Main(int argc, char** argv) {
   absl::SetProgramUsageMessage(
       "vla-client [--server=HOST:PORT] info | predict --image=F --instruction=S | episode "
       "--frames=DIR|VIDEO|synthetic --instruction=S --steps=N [--policy=P] [--json] "
-      "[--stream]");
+      "[--stream] [--overlay_dir=DIR] | compare --frames=... --steps=N [--policies=a,b,...]");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
-  if (args.size() != 2) return Usage("expected exactly one subcommand: info, predict, episode");
+  if (args.size() != 2) {
+    return Usage("expected exactly one subcommand: info, predict, episode, compare");
+  }
   const std::string command = args[1];
-  if (command != "info" && command != "predict" && command != "episode") {
+  if (command != "info" && command != "predict" && command != "episode" && command != "compare") {
     return Usage(absl::StrCat("unknown subcommand \"", command, "\""));
   }
   absl::StatusOr<std::unique_ptr<PolicyClient>> client = ConnectFromFlags();
   if (!client.ok()) return Fail(client.status());
   if (command == "info") return RunInfo(**client);
   if (command == "predict") return RunPredict(**client);
+  if (command == "compare") return RunCompareCommand(**client);
   return RunEpisodeCommand(**client);
 }
 

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The README's first command: installs, builds, makes the embedded tiny model (the build does
-# it), starts vla-server on a free local port, runs one 20-step synthetic episode through the
-# C++ client with the default policy (InfoEntropy), prints actions and reuse figures, stops.
+# it), starts vla-server on a free local port, runs one 20-step synthetic episode (a static
+# camera, a moving gripper) through the C++ client with the default policy (InfoEntropy),
+# prints actions and reuse figures, writes one overlay picture per step (which patches were
+# reused, important, static) into $BUILD_DIR/quickstart-overlays, stops.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 deploy/install-deps.sh
@@ -23,5 +25,5 @@ METRICS="$(sed -E 's/.*"metrics": "([^"]+)".*/\1/' "$TMP/ready.json")"
 echo "quickstart: vla-server on $GRPC (metrics on http://$METRICS/metrics)"
 "$BUILD_DIR/bin/vla-client" --server="$GRPC" episode --frames=synthetic \
   --instruction="pick up the black bowl and place it on the plate" --steps=20 \
-  --unnorm_key=bridge_orig
+  --unnorm_key=bridge_orig --overlay_dir="$BUILD_DIR/quickstart-overlays"
 echo "quickstart: done"
