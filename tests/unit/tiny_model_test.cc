@@ -211,7 +211,8 @@ TEST_F(TinyModelTest, QueryAndKeyRowsCarryTheSharpness) {
           sq += static_cast<double>(w[i]) * w[i];
         }
         const double rms = std::sqrt(sq / (head_dim * cols));
-        const double tau = std::string(proj) == "v_proj" ? 1.0 : TinyAttentionSharpness(3, layer, head);
+        const double tau =
+            std::string(proj) == "v_proj" ? 1.0 : TinyAttentionSharpness(3, layer, head);
         EXPECT_NEAR(rms, std::sqrt(tau / 128.0), 0.06 * std::sqrt(tau / 128.0))
             << name << " head " << head;
       }
