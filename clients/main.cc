@@ -22,6 +22,7 @@
 #include "absl/flags/usage.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "absl/time/time.h"
@@ -48,6 +49,9 @@ ABSL_FLAG(std::string, policy, "default",
 ABSL_FLAG(std::string, params, "",
           "episode: reuse parameters as key=value,... with vla.v1.ReuseParams field names, e.g. "
           "k1=40,k2=60,schedule_steps=10.");
+ABSL_FLAG(std::string, decode_mode, "greedy",
+          "episode: greedy | verify | verify_in_prefill | relaxed (multi-token verification).");
+ABSL_FLAG(int, relaxed_bins, 0, "episode: relaxed acceptance in action bins (0: default 9).");
 ABSL_FLAG(bool, stream, false, "episode: use one StreamEpisode stream instead of unary RPCs.");
 ABSL_FLAG(std::string, session_id, "", "episode: client-chosen session id (32 hex chars).");
 ABSL_FLAG(std::string, encoding, "png",
@@ -135,6 +139,15 @@ int RunEpisodeCommand(PolicyClient& client) {
   options.start.set_session_id(absl::GetFlag(FLAGS_session_id));
   options.start.set_policy(*policy);
   *options.start.mutable_params() = *params;
+  const std::string mode = absl::GetFlag(FLAGS_decode_mode);
+  vla::v1::DecodeMode decode_mode;
+  if (!vla::v1::DecodeMode_Parse("DECODE_MODE_" + absl::AsciiStrToUpper(mode), &decode_mode) ||
+      decode_mode == vla::v1::DECODE_MODE_UNSPECIFIED) {
+    return Usage("--decode_mode: expected greedy, verify, verify_in_prefill or relaxed");
+  }
+  options.start.set_decode_mode(decode_mode);
+  if (absl::GetFlag(FLAGS_relaxed_bins) < 0) return Usage("--relaxed_bins must be >= 0");
+  options.start.set_relaxed_bins(static_cast<uint32_t>(absl::GetFlag(FLAGS_relaxed_bins)));
 
   FrameSourceOptions fo;
   absl::StatusOr<WireEncoding> encoding = ParseWireEncoding(absl::GetFlag(FLAGS_encoding));

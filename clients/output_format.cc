@@ -35,6 +35,8 @@ void AddStats(const vla::v1::StepStats& s, json* j) {
   (*j)["reuse_ratio"] = s.reuse_ratio();
   (*j)["prefill_flops"] = s.prefill_flops();
   (*j)["full_prefill_flops"] = s.full_prefill_flops();
+  (*j)["decode_passes"] = s.decode_passes();
+  (*j)["draft_tokens_accepted"] = s.draft_tokens_accepted();
   (*j)["durations_ms"] = Durations(s);
 }
 

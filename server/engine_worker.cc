@@ -245,6 +245,8 @@ void EngineWorker::RunStart(Job& job) {
   }
   auto engine = pipeline_->NewSession(c.instruction, c.unnorm_key);
   if (!engine.ok()) return job.Fail(engine.status());
+  (*engine)->decode_mode = c.decode_mode;
+  (*engine)->relaxed_bins = c.relaxed_bins;
   auto rec = std::make_unique<SessionRecord>();
   rec->id = id;
   rec->config = c;
@@ -259,6 +261,7 @@ void EngineWorker::RunStart(Job& job) {
   reply.max_reuse_age = c.max_reuse_age;
   reply.ttl_seconds = static_cast<double>(options_.session_ttl.count());
   reply.unnorm_key = rec->engine->unnorm_key;
+  reply.decode_mode = c.decode_mode;
   sessions_[id] = std::move(rec);
   if (metrics_) metrics_->SessionEvent("started");
   job.start_done(std::move(reply));
@@ -427,6 +430,8 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
     reply.static_count = static_cast<int>(reply.static_indices.size());
     reply.prefill_flops = r.prefill_flops;
     reply.full_prefill_flops = r.full_prefill_flops;
+    reply.decode_passes = r.decode_passes;
+    reply.draft_accepted = r.draft_accepted;
     auto& d = reply.durations_ms;
     d["queue"] = job.queue_ms;
     d["decode_image"] = job.decode_image_ms;
@@ -439,6 +444,8 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
       for (const auto& [stage, ms] : d) metrics_->ObserveStage(stage, ms / 1000.0);
       metrics_->ObserveStep(std::string(selection::PolicyName(rec.config.policy)), reply.reused,
                             reply.recomputed, reply.prefill_flops);
+      metrics_->ObserveDecode(DecodeModeName(rec.config.decode_mode), reply.decode_passes,
+                              reply.draft_accepted);
     }
     if (job.kind == Job::kStep) {
       std::vector<float> visual, text;

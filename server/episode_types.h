@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "engine/openvla/pipeline.h"
 #include "engine/openvla/preprocess.h"
 #include "selection/policy.h"
 
@@ -20,7 +21,20 @@ struct EpisodeConfig {
   selection::PolicyKind policy = selection::PolicyKind::kInfoEntropy;
   selection::PolicyParams params;
   int max_reuse_age = 0;    // 0: no cap
+  openvla::DecodeMode decode_mode = openvla::DecodeMode::kGreedy;
+  int relaxed_bins = 9;     // kRelaxed's tolerance in action bins
 };
+
+// The wire spelling of a decode mode, for logs and metric labels.
+inline const char* DecodeModeName(openvla::DecodeMode m) {
+  switch (m) {
+    case openvla::DecodeMode::kGreedy: return "greedy";
+    case openvla::DecodeMode::kVerify: return "verify";
+    case openvla::DecodeMode::kVerifyInPrefill: return "verify_in_prefill";
+    case openvla::DecodeMode::kRelaxed: return "relaxed";
+  }
+  return "greedy";
+}
 
 struct StartReply {
   std::string session_id;
@@ -31,6 +45,7 @@ struct StartReply {
   int max_reuse_age = 0;
   double ttl_seconds = 0;
   std::string unnorm_key;
+  openvla::DecodeMode decode_mode = openvla::DecodeMode::kGreedy;
 };
 
 struct StepReply {
@@ -40,6 +55,7 @@ struct StepReply {
   std::array<int, 7> tokens{};
   int reused = 0, recomputed = 256, important = 0, static_count = 0;
   double prefill_flops = 0, full_prefill_flops = 0;
+  int decode_passes = 6, draft_accepted = 0;
   std::map<std::string, double> durations_ms;
   std::vector<int> reused_indices, important_indices, static_indices;
 };

@@ -33,6 +33,14 @@ Metrics::Metrics() : registry_(std::make_shared<prometheus::Registry>()) {
                       .Name("vla_reuse_ratio")
                       .Help("Fraction of the 256 visual tokens reused or dropped per step")
                       .Register(*registry_);
+  decode_passes_ = &BuildHistogram()
+                       .Name("vla_decode_passes")
+                       .Help("Decode passes per step after the prefill (6 for greedy decoding)")
+                       .Register(*registry_);
+  draft_accepted_ = &BuildHistogram()
+                        .Name("vla_draft_tokens_accepted")
+                        .Help("Action tokens per step taken from accepted draft guesses")
+                        .Register(*registry_);
   reused_total_ = &BuildCounter()
                        .Name("vla_tokens_reused_total")
                        .Help("Visual tokens whose K/V were reused or dropped")
@@ -160,6 +168,12 @@ void Metrics::ObserveStep(const std::string& policy, int reused, int recomputed,
   reused_total_->Add({{"policy", policy}}).Increment(reused);
   recomputed_total_->Add({{"policy", policy}}).Increment(recomputed);
   prefill_flops_total_->Add({{"policy", policy}}).Increment(prefill_flops);
+}
+
+void Metrics::ObserveDecode(const std::string& mode, int passes, int accepted) {
+  const Histogram::BucketBoundaries counts{0, 1, 2, 3, 4, 5, 6};
+  decode_passes_->Add({{"mode", mode}}, counts).Observe(passes);
+  draft_accepted_->Add({{"mode", mode}}, counts).Observe(accepted);
 }
 
 void Metrics::CountRequest(const std::string& rpc, const std::string& code) {

@@ -32,6 +32,8 @@ class Metrics {
 
   void ObserveStage(const std::string& stage, double seconds);
   void ObserveStep(const std::string& policy, int reused, int recomputed, double prefill_flops);
+  // One step's action decoding: decode passes run and draft tokens accepted, by decode mode.
+  void ObserveDecode(const std::string& mode, int passes, int accepted);
   void CountRequest(const std::string& rpc, const std::string& code);
   void SessionEvent(const std::string& event);  // started|ended|expired|evicted
   void SetSessionsActive(double n);
@@ -49,6 +51,8 @@ class Metrics {
   std::string bound_;
   prometheus::Family<prometheus::Histogram>* step_duration_;
   prometheus::Family<prometheus::Histogram>* reuse_ratio_;
+  prometheus::Family<prometheus::Histogram>* decode_passes_;
+  prometheus::Family<prometheus::Histogram>* draft_accepted_;
   prometheus::Family<prometheus::Counter>* reused_total_;
   prometheus::Family<prometheus::Counter>* recomputed_total_;
   prometheus::Family<prometheus::Counter>* prefill_flops_total_;

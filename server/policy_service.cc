@@ -42,6 +42,29 @@ pb::ReusePolicy ToProto(selection::PolicyKind k) {
   return pb::POLICY_UNSPECIFIED;
 }
 
+absl::StatusOr<openvla::DecodeMode> FromProto(pb::DecodeMode m) {
+  switch (m) {
+    case pb::DECODE_MODE_UNSPECIFIED:
+    case pb::DECODE_MODE_GREEDY: return openvla::DecodeMode::kGreedy;
+    case pb::DECODE_MODE_VERIFY: return openvla::DecodeMode::kVerify;
+    case pb::DECODE_MODE_VERIFY_IN_PREFILL: return openvla::DecodeMode::kVerifyInPrefill;
+    case pb::DECODE_MODE_RELAXED: return openvla::DecodeMode::kRelaxed;
+    default: break;
+  }
+  return absl::InvalidArgumentError(
+      absl::StrCat("decode_mode: unknown value ", static_cast<int>(m)));
+}
+
+pb::DecodeMode ToProto(openvla::DecodeMode m) {
+  switch (m) {
+    case openvla::DecodeMode::kGreedy: return pb::DECODE_MODE_GREEDY;
+    case openvla::DecodeMode::kVerify: return pb::DECODE_MODE_VERIFY;
+    case openvla::DecodeMode::kVerifyInPrefill: return pb::DECODE_MODE_VERIFY_IN_PREFILL;
+    case openvla::DecodeMode::kRelaxed: return pb::DECODE_MODE_RELAXED;
+  }
+  return pb::DECODE_MODE_UNSPECIFIED;
+}
+
 absl::Status ApplyParams(const pb::ReuseParams& in, selection::PolicyParams* p, int* max_age) {
   auto range = [](const char* name, double v, double lo, double hi) -> absl::Status {
     if (!(v >= lo && v <= hi)) {
@@ -124,6 +147,7 @@ void FillStartResponse(const StartReply& r, pb::StartEpisodeResponse* out) {
   FillParams(r.policy, r.params, r.max_reuse_age, out->mutable_params());
   out->set_ttl_seconds(r.ttl_seconds);
   out->set_unnorm_key(r.unnorm_key);
+  out->set_decode_mode(ToProto(r.decode_mode));
 }
 
 void FillStepResponse(const StepReply& r, pb::StepResponse* out) {
@@ -139,6 +163,8 @@ void FillStepResponse(const StepReply& r, pb::StepResponse* out) {
   s->set_important_tokens(r.important);
   s->set_static_tokens(r.static_count);
   s->set_reuse_ratio(r.reused / 256.0);
+  s->set_decode_passes(static_cast<uint32_t>(r.decode_passes));
+  s->set_draft_tokens_accepted(static_cast<uint32_t>(r.draft_accepted));
   for (const auto& [k, v] : r.durations_ms) (*s->mutable_durations_ms())[k] = v;
   for (int i : r.reused_indices) out->add_reused_token_indices(i);
   for (int i : r.important_indices) out->add_important_token_indices(i);
@@ -186,6 +212,14 @@ absl::StatusOr<EpisodeConfig> PolicyServiceImpl::ToEpisodeConfig(
   if (req.has_params()) {
     if (absl::Status s = ApplyParams(req.params(), &c.params, &c.max_reuse_age); !s.ok()) return s;
   }
+  auto mode = FromProto(req.decode_mode());
+  if (!mode.ok()) return mode.status();
+  c.decode_mode = *mode;
+  if (req.relaxed_bins() > 255) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("relaxed_bins ", req.relaxed_bins(), " exceeds the 256 action bins"));
+  }
+  if (req.relaxed_bins() > 0) c.relaxed_bins = static_cast<int>(req.relaxed_bins());
   return c;
 }
 

@@ -301,6 +301,42 @@ TEST_F(ServerE2eTest, ClientEpisodeOverUnaryRpcsPrintsJsonLines) {
   CheckEpisodeJson(r.out, 5);
 }
 
+// Multi-token verification through the wire: the lossless modes give greedy decoding's tokens
+// on the same frames (policy none, so the prefills are identical), and every step accounts for
+// its 7 tokens as 1 from the prefill + decode passes + accepted draft tokens.
+TEST_F(ServerE2eTest, VerifyDecodeModesGiveGreedyTokensAndReportPasses) {
+  auto episode = [&](const std::string& mode) {
+    const ProcessResult r = RunClient(
+        {"episode", "--frames=synthetic", "--steps=4", "--json", "--policy=none",
+         "--decode_mode=" + mode, std::string("--instruction=") + kInstruction,
+         "--unnorm_key=" + unnorm_key_});
+    EXPECT_TRUE(r.ExitedWith(0)) << r.Describe() << ServerLog();
+    std::vector<nlohmann::json> steps;
+    for (absl::string_view line : absl::StrSplit(r.out, '\n', absl::SkipWhitespace())) {
+      steps.push_back(nlohmann::json::parse(std::string(line), nullptr, false));
+    }
+    return steps;
+  };
+  const auto greedy = episode("greedy");
+  ASSERT_EQ(greedy.size(), 4u);
+  for (const std::string mode : {"verify", "verify_in_prefill"}) {
+    SCOPED_TRACE(mode);
+    const auto got = episode(mode);
+    ASSERT_EQ(got.size(), 4u);
+    for (size_t t = 0; t < got.size(); ++t) {
+      EXPECT_EQ(got[t]["tokens"], greedy[t]["tokens"]) << "step " << t;
+      EXPECT_EQ(greedy[t]["decode_passes"].get<int>(), kActionDim - 1);
+      EXPECT_EQ(1 + got[t]["decode_passes"].get<int>() + got[t]["draft_tokens_accepted"].get<int>(),
+                kActionDim)
+          << "step " << t;
+    }
+  }
+  const ProcessResult bad = RunClient({"episode", "--frames=synthetic", "--steps=1",
+                                       "--decode_mode=sometimes",
+                                       std::string("--instruction=") + kInstruction});
+  EXPECT_FALSE(bad.ExitedWith(0)) << "an unknown decode mode is a usage error";
+}
+
 TEST_F(ServerE2eTest, ClientEpisodeOverStreamPrintsJsonLines) {
   const ProcessResult r =
       RunClient({"episode", "--frames=synthetic", "--steps=3", "--json", "--stream",
