@@ -66,6 +66,7 @@ struct EngineWorker::Job {
   SessionRecord* record = nullptr;
   std::unique_ptr<SessionRecord> temp;  // Predict: a session for this call only
   StepPlan plan;
+  openvla::InStepPruning pruning;  // plan.in_step: the engine hook into `plan`
   double selection_ms = 0;
   double queue_ms = 0;
 
@@ -385,6 +386,10 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
     inputs[i].rgb224 = &ready[i]->frame;
     inputs[i].plan = ready[i]->plan.reuse.empty() ? nullptr : &ready[i]->plan.reuse;
     inputs[i].capture = &ready[i]->plan.capture;
+    if (ready[i]->plan.in_step) {
+      ready[i]->pruning = MakeInStepPruning(ready[i]->plan);
+      inputs[i].pruning = &ready[i]->pruning;
+    }
     const bool want = ready[i]->kind == Job::kStep && ready[i]->plan.capture_embeddings;
     any_capture = any_capture || want;
     const openvla::Session& session = *ready[i]->record->engine;

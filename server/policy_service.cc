@@ -96,6 +96,10 @@ absl::Status ApplyParams(const pb::ReuseParams& in, selection::PolicyParams* p, 
     p->static_combined_split.k_vis = static_cast<int>(std::lround(in.static_alpha() * total));
     p->static_combined_split.k_attn = total - p->static_combined_split.k_vis;
   }
+  if (in.has_prune_previous_step()) {
+    p->prune_attention = in.prune_previous_step() ? selection::PruneAttention::kPreviousStep
+                                                  : selection::PruneAttention::kCurrentStep;
+  }
   if (in.has_sparsevlm_keep_tokens()) {
     if (auto s = range("sparsevlm_keep_tokens", in.sparsevlm_keep_tokens(), 1, 256); !s.ok()) return s;
     // Scale the published schedule so that its last stage keeps the requested count.
@@ -204,11 +208,6 @@ absl::StatusOr<EpisodeConfig> PolicyServiceImpl::ToEpisodeConfig(
   auto kind = FromProto(req.policy(), worker_->options().default_policy);
   if (!kind.ok()) return kind.status();
   c.policy = *kind;
-  if (c.policy == selection::PolicyKind::kFastV || c.policy == selection::PolicyKind::kSparseVlm) {
-    // The engine does not yet apply in-step pruning stages: rank by the previous step's
-    // attention (a documented deviation of the selection module).
-    c.params.prune_attention = selection::PruneAttention::kPreviousStep;
-  }
   if (req.has_params()) {
     if (absl::Status s = ApplyParams(req.params(), &c.params, &c.max_reuse_age); !s.ok()) return s;
   }

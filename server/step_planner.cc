@@ -1,8 +1,25 @@
 #include "server/step_planner.h"
 
+#include <algorithm>
 #include <utility>
 
+#include "selection/pruning.h"
+
 namespace vla::server {
+namespace {
+
+// The engine's form of a TokenPlan: empty when it skips nothing.
+void ToReusePlan(const selection::TokenPlan& plan, openvla::ReusePlan& reuse) {
+  reuse = openvla::ReusePlan{};
+  if (plan.NumSkipped() == 0) return;
+  reuse.stop_layer.assign(plan.skip_from.begin(), plan.skip_from.end());
+  reuse.drop.resize(openvla::kNumVisualTokens);
+  for (int i = 0; i < openvla::kNumVisualTokens; ++i) {
+    reuse.drop[i] = plan.mode[i] == selection::SkipMode::kDrop;
+  }
+}
+
+}  // namespace
 
 absl::StatusOr<StepPlan> PlanStep(const EpisodeConfig& config, const ReuseState& state,
                                   const openvla::RgbImage& frame, const PlanShape& shape) {
@@ -41,23 +58,10 @@ absl::StatusOr<StepPlan> PlanStep(const EpisodeConfig& config, const ReuseState&
       }
     }
   }
-  // In-step stages (PruneAttention::kCurrentStep) need the engine to decide inside the
-  // prefill, which it does not do yet; the service asks for kPreviousStep (policy_service.cc).
-  // Refuse instead of silently running a full prefill.
-  bool pending = out.plan.raters_pending;
-  for (const selection::PruneStage& s : out.plan.stages) pending = pending || !s.applied;
-  if (pending) {
-    return absl::UnimplementedError(
-        "in-step pruning (prune_attention = current step) is not supported by the engine yet; "
-        "use the previous-step variant");
-  }
-  if (out.plan.NumSkipped() > 0) {
-    out.reuse.stop_layer.assign(out.plan.skip_from.begin(), out.plan.skip_from.end());
-    out.reuse.drop.resize(openvla::kNumVisualTokens);
-    for (int i = 0; i < openvla::kNumVisualTokens; ++i) {
-      out.reuse.drop[i] = out.plan.mode[i] == selection::SkipMode::kDrop;
-    }
-  }
+  // In-step stages (PruneAttention::kCurrentStep): the engine decides inside the prefill.
+  out.in_step = out.plan.raters_pending;
+  for (const selection::PruneStage& s : out.plan.stages) out.in_step = out.in_step || !s.applied;
+  ToReusePlan(out.plan, out.reuse);
   const selection::StatisticsRequest req =
       selection::RequiredStatistics(config.policy, config.params, shape.num_layers);
   out.capture.text_to_vision_mean = req.mean_text_to_vision;
@@ -65,6 +69,36 @@ absl::StatusOr<StepPlan> PlanStep(const EpisodeConfig& config, const ReuseState&
   out.capture.layer_entropy = req.layer_entropies;
   out.capture_embeddings = req.input_embeddings;
   return out;
+}
+
+openvla::InStepPruning MakeInStepPruning(StepPlan& plan) {
+  openvla::InStepPruning h;
+  h.plan = &plan.reuse;
+  for (const selection::PruneStage& s : plan.plan.stages) {
+    if (!s.applied && std::find(h.decision_layers.begin(), h.decision_layers.end(),
+                                s.decision_layer) == h.decision_layers.end()) {
+      h.decision_layers.push_back(s.decision_layer);
+    }
+  }
+  h.decision_rows = plan.plan.decision_rows;
+  selection::TokenPlan* tp = &plan.plan;
+  if (tp->raters_pending) {
+    h.on_inputs = [tp](std::span<const float> visual, std::span<const float> text, int num_text,
+                       int hidden) -> absl::StatusOr<std::vector<int>> {
+      if (absl::Status s = selection::ApplyInStepRaters(visual, text, num_text, hidden, *tp);
+          !s.ok()) {
+        return s;
+      }
+      return tp->decision_rows;
+    };
+  }
+  h.on_decision = [tp](int layer, std::span<const float> attention,
+                       openvla::ReusePlan& reuse) -> absl::Status {
+    if (absl::Status s = selection::ApplyInStepDecision(layer, attention, *tp); !s.ok()) return s;
+    ToReusePlan(*tp, reuse);
+    return absl::OkStatus();
+  };
+  return h;
 }
 
 void CommitStep(const StepPlan& plan, const openvla::StepResult& result, openvla::RgbImage frame,

@@ -49,15 +49,23 @@ struct StepPlan {
   openvla::ReusePlan reuse;           // the engine's form of `plan`; empty: full prefill
   openvla::AttentionCapture capture;  // statistics the next step's plan reads
   bool capture_embeddings = false;    // the worker must keep this step's input embeddings
+  // FastV / SparseVLM in-step (PruneAttention::kCurrentStep): `plan` has stages the engine
+  // applies inside the prefill (MakeInStepPruning); `plan` and `reuse` then hold the drops.
+  bool in_step = false;
 };
 
 // The plan of the step at timestep state.next_t on `frame` (224x224). t = 0 (also after a
 // failed step) and the first frame give a full prefill for every cross-frame policy. The
 // staleness cap (config.max_reuse_age > 0) recomputes tokens reused that many steps in a row.
-// Errors: the selection module's (invalid params, missing statistics); UNIMPLEMENTED for a
-// plan with in-step pruning stages (the engine cannot run them yet).
+// Errors: the selection module's (invalid params, missing statistics).
 absl::StatusOr<StepPlan> PlanStep(const EpisodeConfig& config, const ReuseState& state,
                                   const openvla::RgbImage& frame, const PlanShape& shape);
+
+// The engine hook of an in-step plan (plan.in_step): SparseVLM's raters from this step's input
+// embeddings (ApplyInStepRaters), then after each decision layer ApplyInStepDecision on
+// plan.plan with plan.reuse rewritten to match. The hook points into `plan`, which must stay
+// where it is until the step ran.
+openvla::InStepPruning MakeInStepPruning(StepPlan& plan);
 
 // After the engine ran `plan` on `frame` and produced `result`: the frame, statistics and
 // reuse ages move into `state`, next_t advances and force_full clears. `visual_embeds` /

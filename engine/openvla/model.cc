@@ -325,6 +325,23 @@ struct OpenVlaModel::Impl {
     bool drop;    // at stop: drop (true) or reuse cached K/V (false)
   };
 
+  // The plan an item's prefill reads: the in-step pruning's (updated as it runs) or `plan`.
+  static const ReusePlan* PlanOf(const PrefillItem& it) {
+    return it.pruning != nullptr ? it.pruning->plan : it.plan;
+  }
+
+  static absl::Status ValidatePlan(const ReusePlan* plan) {
+    if (plan != nullptr && !plan->empty()) {
+      if (plan->stop_layer.size() != kNumVisualTokens || plan->drop.size() != kNumVisualTokens) {
+        return absl::InvalidArgumentError("reuse plan must cover exactly 256 visual tokens");
+      }
+      for (int s : plan->stop_layer) {
+        if (s < 0) return absl::InvalidArgumentError("reuse plan has a negative layer");
+      }
+    }
+    return absl::OkStatus();
+  }
+
   absl::Status ValidateItem(const PrefillItem& it) {
     const auto& t = cfg.text;
     if (it.kv == nullptr) return absl::InvalidArgumentError("prefill item without a KV cache");
@@ -351,13 +368,20 @@ struct OpenVlaModel::Impl {
     if (it.visual.rows() != kNumVisualTokens || it.visual.cols() != t.hidden_size) {
       return absl::InvalidArgumentError("visual embeddings must be [256, hidden]");
     }
-    if (it.plan != nullptr && !it.plan->empty()) {
-      if (it.plan->stop_layer.size() != kNumVisualTokens || it.plan->drop.size() != kNumVisualTokens) {
-        return absl::InvalidArgumentError("reuse plan must cover exactly 256 visual tokens");
+    RETURN_IF_ERROR(ValidatePlan(PlanOf(it)));
+    if (it.pruning != nullptr) {
+      const InStepPruning& pr = *it.pruning;
+      if (pr.plan == nullptr || !pr.on_decision) {
+        return absl::InvalidArgumentError(
+            "in-step pruning needs a plan and an on_decision callback");
       }
-      for (int s : it.plan->stop_layer) {
-        if (s < 0) return absl::InvalidArgumentError("reuse plan has a negative layer");
+      for (int l : pr.decision_layers) {
+        if (l < 0 || l >= t.num_hidden_layers) {
+          return absl::InvalidArgumentError(absl::StrCat(
+              "pruning decision at layer ", l, " outside the model's ", t.num_hidden_layers));
+        }
       }
+      if (!pr.on_inputs) RETURN_IF_ERROR(ValidateDecisionRows(it, pr.decision_rows));
     }
     if (it.capture != nullptr) {
       for (int l : it.capture->layers) {
@@ -365,6 +389,18 @@ struct OpenVlaModel::Impl {
           return absl::InvalidArgumentError(absl::StrCat("attention capture of layer ", l,
                                                          " outside the model's ", t.num_hidden_layers));
         }
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  static absl::Status ValidateDecisionRows(const PrefillItem& it, std::span<const int> rows) {
+    const int nt = static_cast<int>(it.text_ids.size()) - 1;
+    if (rows.empty()) return absl::InvalidArgumentError("in-step pruning without decision rows");
+    for (int r : rows) {
+      if (r < 0 || r >= nt) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("pruning decision row ", r, " outside the ", nt, " text rows"));
       }
     }
     return absl::OkStatus();
@@ -383,7 +419,7 @@ struct OpenVlaModel::Impl {
       const int n = PromptLength(static_cast<int>(items[i].text_ids.size()));
       prompt_len[i] = n;
       total_len[i] = n + static_cast<int>(items[i].draft.size());
-      const ReusePlan* plan = items[i].plan;
+      const ReusePlan* plan = PlanOf(items[i]);
       const bool has_plan = plan != nullptr && !plan->empty();
       for (int p = 0; p < total_len[i]; ++p) {
         Row r{static_cast<int>(i), p, kNeverStops, false};
@@ -414,6 +450,23 @@ struct OpenVlaModel::Impl {
       }
     }
     Dump("llm.inputs_embeds", x);
+    {
+      int64_t off = 0;
+      for (size_t i = 0; i < items.size(); ++i) {
+        InStepPruning* pr = items[i].pruning;
+        if (pr != nullptr && pr->on_inputs) {
+          const int nt = static_cast<int>(items[i].text_ids.size()) - 1;
+          std::vector<float> vis(static_cast<size_t>(kNumVisualTokens) * d),
+              text(static_cast<size_t>(nt) * d);
+          RETURN_IF_ERROR(be->Download(x.RowSlice(off + 1, off + 1 + kNumVisualTokens), vis));
+          RETURN_IF_ERROR(
+              be->Download(x.RowSlice(off + 1 + kNumVisualTokens, off + prompt_len[i]), text));
+          ASSIGN_OR_RETURN(pr->decision_rows, pr->on_inputs(vis, text, nt, static_cast<int>(d)));
+          RETURN_IF_ERROR(ValidateDecisionRows(items[i], pr->decision_rows));
+        }
+        off += total_len[i];
+      }
+    }
 
     std::vector<StatsAccumulators> acc(items.size());
     for (size_t i = 0; i < items.size(); ++i) {
@@ -481,7 +534,7 @@ struct OpenVlaModel::Impl {
         Tensor kc = it.kv->k(l).RowSlice(0, n), vc = it.kv->v(l).RowSlice(0, n);
         be->ScatterRows(k.RowSlice(begin, end), ipos, kc);
         be->ScatterRows(v.RowSlice(begin, end), ipos, vc);
-        const std::vector<uint8_t> visible = VisibleKeys(it.plan, l, n);
+        const std::vector<uint8_t> visible = VisibleKeys(PlanOf(it), l, n);
         be->Attention(q.RowSlice(begin, end), ipos, kc, vc, visible, as, attn.RowSlice(begin, end));
         for (int64_t r = begin; r < end; ++r) {
           double vis = 0;
@@ -494,6 +547,26 @@ struct OpenVlaModel::Impl {
               visible.empty() ? visible : std::vector<uint8_t>(visible.begin(), visible.begin() + np);
           RETURN_IF_ERROR(CaptureStats(it, l, q.RowSlice(begin, end), ipos, kc.RowSlice(0, np),
                                        vis_prompt, as, np, acc[i]));
+        }
+        if (it.pruning != nullptr &&
+            std::count(it.pruning->decision_layers.begin(), it.pruning->decision_layers.end(), l)) {
+          const int np = prompt_len[i];  // the decision rows attend over the prompt only
+          const std::vector<uint8_t> vis_prompt =
+              visible.empty() ? visible
+                              : std::vector<uint8_t>(visible.begin(), visible.begin() + np);
+          RETURN_IF_ERROR(
+              Decide(it, l, q.RowSlice(begin, end), ipos, kc.RowSlice(0, np), vis_prompt, as, np));
+          // Re-read the plan: rows it now stops from l + 1 leave at the next layer's gather.
+          const ReusePlan* plan = it.pruning->plan;
+          if (!plan->empty()) {
+            for (int64_t r = begin; r < end; ++r) {
+              const int p = rows[r].pos;
+              if (p >= 1 && p <= kNumVisualTokens) {
+                rows[r].stop = plan->stop_layer[p - 1];
+                rows[r].drop = plan->drop[p - 1] != 0;
+              }
+            }
+          }
         }
         begin = end;
       }
@@ -580,6 +653,51 @@ struct OpenVlaModel::Impl {
     if (cap.text_to_vision_mean) be->Add(acc.mean, to_vision);
     if (want_layer) be->Copy(to_vision, acc.layers[slot - cap.layers.begin()]);
     if (cap.layer_entropy) be->RowEntropy(mean, acc.entropy.RowSlice(l, l + 1));
+    return absl::OkStatus();
+  }
+
+  // In-step pruning after layer l: the head-mean attention of the item's decision rows over the
+  // visual keys, handed to on_decision, whose plan update is checked to touch layers > l only.
+  absl::Status Decide(PrefillItem& it, int l, const Tensor& q, std::span<const int32_t> ipos,
+                      const Tensor& kc, const std::vector<uint8_t>& visible,
+                      const AttentionShape& as, int n) {
+    InStepPruning& pr = *it.pruning;
+    const int text_start = 1 + kNumVisualTokens;
+    std::vector<int32_t> row_idx, rpos;
+    for (int w : pr.decision_rows) {
+      const auto found = std::find(ipos.begin(), ipos.end(), text_start + w);
+      VLA_CHECK(found != ipos.end());  // text rows are computed in every layer
+      row_idx.push_back(static_cast<int32_t>(found - ipos.begin()));
+      rpos.push_back(text_start + w);
+    }
+    const int nr = static_cast<int>(row_idx.size());
+    const int H = as.num_heads;
+    ASSIGN_OR_RETURN(Tensor qr, Alloc(nr, q.cols()));
+    be->GatherRows(q, row_idx, qr);
+    ASSIGN_OR_RETURN(Tensor probs, Alloc(static_cast<int64_t>(nr) * H, n));
+    be->AttentionProbs(qr, rpos, kc, visible, as, probs);
+    ASSIGN_OR_RETURN(Tensor mean, Alloc(nr, n));
+    be->HeadMean(probs, H, mean);
+    ASSIGN_OR_RETURN(Tensor to_vision, Alloc(nr, kNumVisualTokens));
+    be->Copy(mean.ColSlice(1, 1 + kNumVisualTokens), to_vision);
+    std::vector<float> host(static_cast<size_t>(nr) * kNumVisualTokens);
+    RETURN_IF_ERROR(be->Download(to_vision, host));
+    ReusePlan& plan = *pr.plan;
+    const ReusePlan before = plan;
+    RETURN_IF_ERROR(pr.on_decision(l, host, plan));
+    RETURN_IF_ERROR(ValidatePlan(&plan));
+    for (int j = 0; j < kNumVisualTokens && !plan.empty(); ++j) {
+      const int old_stop = before.empty() ? kNeverStops : before.stop_layer[j];
+      const bool old_drop = !before.empty() && before.drop[j];
+      const bool changed = plan.stop_layer[j] != old_stop || (plan.drop[j] != 0) != old_drop;
+      if (changed && (plan.stop_layer[j] <= l || old_stop <= l)) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "in-step pruning at layer ", l, " changed visual token ", j, " at a layer <= ", l));
+      }
+    }
+    if (plan.empty() && !before.empty()) {
+      return absl::InvalidArgumentError("in-step pruning emptied the plan");
+    }
     return absl::OkStatus();
   }
 

@@ -25,11 +25,37 @@ namespace vla::openvla {
 // bisecting a mismatch against the reference. The tensor is only valid during the call.
 using DumpFn = std::function<void(std::string_view name, const Tensor& t)>;
 
+// In-step token pruning (FastV C.1, SparseVLM C.2): the prefill asks for the drop decisions
+// while it runs, from the attention of the step being computed, and updates `plan` in place.
+struct InStepPruning {
+  // The item's plan (required): read as PrefillItem::plan is, updated by on_decision. Pass the
+  // same plan to the step's decode passes so the tokens dropped here stay hidden there.
+  ReusePlan* plan = nullptr;
+  std::vector<int> decision_layers;  // after each of these layers on_decision is called
+  // Text rows (0-based: LLM position 257 + row) whose attention on_decision receives, in order.
+  std::vector<int> decision_rows;
+  // Optional, called once the inputs are assembled (before layer 0) with the host rows of the
+  // visual embeddings [256 x hidden] and the text embeddings [|W| x hidden], row-major; its
+  // result replaces decision_rows (SparseVLM's raters).
+  std::function<absl::StatusOr<std::vector<int>>(std::span<const float> visual,
+                                                 std::span<const float> text, int num_text,
+                                                 int hidden)>
+      on_inputs;
+  // Called after decoder layer `layer` of decision_layers with the head-mean attention
+  // probabilities [decision_rows.size() x 256] (row-major) of the decision rows over the visual
+  // keys (softmax over every key the row sees at that layer: causal, dropped keys excluded).
+  // May only change what happens from layer + 1 on (stop_layer > layer for every token it
+  // changes); the prefill leaves out the tokens it drops from their stop layer.
+  std::function<absl::Status(int layer, std::span<const float> attention, ReusePlan& plan)>
+      on_decision;
+};
+
 struct PrefillItem {
   kv_cache::KvCache* kv = nullptr;
   Tensor visual;                  // [256, hidden] projector output of this session's image
   std::span<const int> text_ids;  // prompt ids, BOS first (the image goes after BOS)
   const ReusePlan* plan = nullptr;          // null or empty: full prefill
+  InStepPruning* pruning = nullptr;         // set: pruning->plan replaces `plan`
   const AttentionCapture* capture = nullptr;  // null: no statistics
   // Draft tokens fed right after the prompt (positions PromptLength, PromptLength + 1, ...;
   // causal, always computed): multi-token verification riding along in the prefill.

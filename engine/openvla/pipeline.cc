@@ -128,6 +128,7 @@ absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepRes
     pre[i].text_ids = s.prompt_ids;
     pre[i].plan = inputs[i].plan;
     pre[i].capture = inputs[i].capture;
+    pre[i].pruning = inputs[i].pruning;
     if (s.decode_mode == DecodeMode::kVerifyInPrefill &&
         static_cast<int>(s.previous_tokens.size()) == kActionTokens) {
       pre[i].draft = std::span<const int>(s.previous_tokens.data(), kDraftInPrefill);
@@ -146,7 +147,7 @@ absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepRes
   for (size_t i = 0; i < B; ++i) {
     const Session& s = *inputs[i].session;
     dec[i].kv = pre[i].kv;
-    dec[i].plan = inputs[i].plan;
+    dec[i].plan = inputs[i].pruning != nullptr ? inputs[i].pruning->plan : inputs[i].plan;
     dec[i].position = s.prompt_length;
     options[i].speculate = s.decode_mode != DecodeMode::kGreedy;
     options[i].relaxed_bins = s.decode_mode == DecodeMode::kRelaxed ? s.relaxed_bins : -1;

@@ -58,6 +58,9 @@ struct StepInput {
   const RgbImage* rgb224 = nullptr;         // the frame after resizing (224x224)
   const ReusePlan* plan = nullptr;          // null/empty: full recompute
   const AttentionCapture* capture = nullptr;
+  // Set: FastV / SparseVLM decide inside the prefill; pruning->plan replaces `plan` in the
+  // prefill and the decode passes, and holds the drops taken when Step returns.
+  InStepPruning* pruning = nullptr;
 };
 
 struct StepTimings {

@@ -149,9 +149,12 @@ void CheckEpisode(const std::string& policy, const ProcessResult& r) {
     const double flops = j["prefill_flops"].get<double>();
     const double full = j["full_prefill_flops"].get<double>();
     EXPECT_GT(flops, 0);
-    if (t == 0) EXPECT_EQ(reused, 0) << "step 0 has nothing to reuse";
+    // FastV and SparseVLM prune within the step (the server's default): step 0 drops tokens
+    // too ("reused" counts the tokens not computed in at least one layer).
+    const bool in_step = policy == "fastv" || policy == "sparsevlm";
+    if (t == 0 && !in_step) EXPECT_EQ(reused, 0) << "step 0 has nothing to reuse";
     if (policy == "none") EXPECT_EQ(reused, 0) << "policy none reuses nothing";
-    if (policy != "none" && t > 0) {
+    if (policy != "none" && (t > 0 || in_step)) {
       EXPECT_GT(reused, 0) << "a static camera should let " << policy << " skip tokens";
     }
     // The plan's FLOPs: a full prefill exactly when nothing is skipped, less otherwise

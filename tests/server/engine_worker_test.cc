@@ -57,10 +57,7 @@ class EngineWorkerTest : public ::testing::Test {
     c.instruction = kInstruction;
     c.unnorm_key = "bridge_orig";
     c.session_id = id;
-    c.policy = kind;
-    if (kind == PolicyKind::kFastV || kind == PolicyKind::kSparseVlm) {
-      c.params.prune_attention = selection::PruneAttention::kPreviousStep;  // as the service
-    }
+    c.policy = kind;  // FastV / SparseVLM: in-step pruning, the service's default
     return c;
   }
 
@@ -176,8 +173,10 @@ TEST_F(EngineWorkerTest, EveryPolicyRunsAWholeEpisode) {
       absl::StatusOr<StepReply> r = Step(id, t, Frame(t));
       ASSERT_TRUE(r.ok()) << "t=" << t << ": " << r.status();
       EXPECT_EQ(r->reused + r->recomputed, 256);
-      if (t == 0 || k == PolicyKind::kNone) EXPECT_EQ(r->reused, 0) << "t=" << t;
-      if (t > 0 && k != PolicyKind::kNone) EXPECT_GT(r->reused, 0) << "t=" << t;
+      // In-step pruning (FastV, SparseVLM) drops tokens from step 0 on.
+      const bool in_step = k == PolicyKind::kFastV || k == PolicyKind::kSparseVlm;
+      if ((t == 0 && !in_step) || k == PolicyKind::kNone) EXPECT_EQ(r->reused, 0) << "t=" << t;
+      if ((t > 0 || in_step) && k != PolicyKind::kNone) EXPECT_GT(r->reused, 0) << "t=" << t;
     }
     Pending<EndReply> end;
     worker_->SubmitEnd(id, end.Callback());

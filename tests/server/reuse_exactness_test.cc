@@ -137,7 +137,8 @@ class ReuseExactnessTest : public ::testing::Test {
     c.instruction = kInstruction;
     c.policy = kind;
     if (kind == PolicyKind::kFastV || kind == PolicyKind::kSparseVlm) {
-      c.params.prune_attention = selection::PruneAttention::kPreviousStep;  // as the service
+      // The previous-step variant: the whole plan is known before the prefill.
+      c.params.prune_attention = selection::PruneAttention::kPreviousStep;
     }
     return c;
   }
