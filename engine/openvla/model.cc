@@ -613,6 +613,22 @@ struct OpenVlaModel::Impl {
     return absl::OkStatus();
   }
 
+  // The head-mean attention distribution [rows, n] of query rows `rows` of q (at positions
+  // `pos`) over keys [0, n) of kc, masked as the layer's attention is.
+  absl::StatusOr<Tensor> HeadMeanAttention(const Tensor& q, const std::vector<int32_t>& rows,
+                                           const std::vector<int32_t>& pos, const Tensor& kc,
+                                           const std::vector<uint8_t>& visible,
+                                           const AttentionShape& as, int n) {
+    const int64_t nr = static_cast<int64_t>(rows.size());
+    ASSIGN_OR_RETURN(Tensor qr, Alloc(nr, q.cols()));
+    be->GatherRows(q, rows, qr);
+    ASSIGN_OR_RETURN(Tensor probs, Alloc(nr * as.num_heads, n));
+    be->AttentionProbs(qr, pos, kc, visible, as, probs);
+    ASSIGN_OR_RETURN(Tensor mean, Alloc(nr, n));
+    be->HeadMean(probs, as.num_heads, mean);
+    return mean;
+  }
+
   // Device-side sums of one item's attention statistics over the layers of a prefill; read
   // back once, after the last layer (FinishStats), so capturing costs no per-layer sync.
   struct StatsAccumulators {
@@ -642,13 +658,7 @@ struct OpenVlaModel::Impl {
     // Every text row is computed in every layer (plans touch visual tokens only).
     VLA_CHECK(nt == it.stats.num_text);
     if (nt == 0) return absl::OkStatus();
-    const int H = as.num_heads;
-    ASSIGN_OR_RETURN(Tensor qt, Alloc(nt, q.cols()));
-    be->GatherRows(q, trow_idx, qt);
-    ASSIGN_OR_RETURN(Tensor probs, Alloc(static_cast<int64_t>(nt) * H, n));
-    be->AttentionProbs(qt, tpos, kc, visible, as, probs);
-    ASSIGN_OR_RETURN(Tensor mean, Alloc(nt, n));
-    be->HeadMean(probs, H, mean);
+    ASSIGN_OR_RETURN(Tensor mean, HeadMeanAttention(q, trow_idx, tpos, kc, visible, as, n));
     const Tensor to_vision = mean.ColSlice(1, 1 + kNumVisualTokens);
     if (cap.text_to_vision_mean) be->Add(acc.mean, to_vision);
     if (want_layer) be->Copy(to_vision, acc.layers[slot - cap.layers.begin()]);
@@ -671,13 +681,7 @@ struct OpenVlaModel::Impl {
       rpos.push_back(text_start + w);
     }
     const int nr = static_cast<int>(row_idx.size());
-    const int H = as.num_heads;
-    ASSIGN_OR_RETURN(Tensor qr, Alloc(nr, q.cols()));
-    be->GatherRows(q, row_idx, qr);
-    ASSIGN_OR_RETURN(Tensor probs, Alloc(static_cast<int64_t>(nr) * H, n));
-    be->AttentionProbs(qr, rpos, kc, visible, as, probs);
-    ASSIGN_OR_RETURN(Tensor mean, Alloc(nr, n));
-    be->HeadMean(probs, H, mean);
+    ASSIGN_OR_RETURN(Tensor mean, HeadMeanAttention(q, row_idx, rpos, kc, visible, as, n));
     ASSIGN_OR_RETURN(Tensor to_vision, Alloc(nr, kNumVisualTokens));
     be->Copy(mean.ColSlice(1, 1 + kNumVisualTokens), to_vision);
     std::vector<float> host(static_cast<size_t>(nr) * kNumVisualTokens);
