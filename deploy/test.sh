@@ -5,7 +5,8 @@
 # pinned reference environment (tests/golden/install-reference.sh: Debian's PyTorch + PyPI pins),
 # regenerates the golden files into the build tree, checks that they are byte-identical to the
 # committed ones and runs the golden tests on the regenerated files too. Exits non-zero on any
-# failure. Every long step is bounded by timeout and announced.
+# failure. After ctest it also installs the Python client (clients/python/install.sh) and runs its
+# pytest tests against the built vla-server. Every long step is bounded by timeout and announced.
 #
 # VLA_REFERENCE=auto (default): skip the regeneration, with a message, only when the Debian
 #   archive or PyPI cannot be reached; =require: fail then instead; =off: skip it.
@@ -23,6 +24,41 @@ step "build $BUILD_DIR (-j $JOBS)"
 timeout 2400 cmake --build "$BUILD_DIR" -j "$JOBS"
 step "ctest"
 (cd "$BUILD_DIR" && timeout 1800 ctest --output-on-failure -j "$JOBS" --timeout 900)
+
+# --- The Python client (clients/python) against the real vla-server ---------------------------
+# VLA_PYTHON_CLIENT=auto (default): skipped, with a message, only when the Debian archive or PyPI
+# cannot be reached; =require: fail then instead; =off: skip it.
+python_client() {
+  local mode="${VLA_PYTHON_CLIENT:-auto}" rc=0
+  if [[ "$mode" == off ]]; then
+    step "Python client tests skipped (VLA_PYTHON_CLIENT=off)"
+    return 0
+  fi
+  step "clients/python/install.sh"
+  timeout 900 clients/python/install.sh || rc=$?
+  if [[ $rc -eq 75 || $rc -eq 124 ]]; then
+    if [[ "$mode" == require ]]; then
+      echo "test.sh: the Python client environment cannot be installed (status $rc), VLA_PYTHON_CLIENT=require"
+      return 1
+    fi
+    step "Python client tests SKIPPED: the Debian archive or PyPI is unreachable (status $rc)"
+    return 0
+  elif [[ $rc -ne 0 ]]; then
+    echo "test.sh: clients/python/install.sh failed (status $rc)"
+    return 1
+  fi
+  local py="${VLA_PY_CLIENT_VENV:-$HOME/.cache/vla-python-client-venv}/bin/python"
+  step "pytest clients/python/tests (vla-server from $BUILD_DIR)"
+  VLA_BUILD_DIR="$(cd "$BUILD_DIR" && pwd)" timeout 600 "$py" -m pytest -v -p no:cacheprovider \
+    clients/python/tests || rc=$?
+  case $rc in
+    0) ;;
+    5) echo "test.sh: pytest collected no Python client tests"; return 1 ;;
+    124) echo "test.sh: the Python client tests ran past 600 s"; return 1 ;;
+    *) echo "test.sh: the Python client tests failed (pytest status $rc)"; return 1 ;;
+  esac
+}
+python_client
 
 # --- The golden reference, regenerated (tests/golden/README.md) --------------------------------
 golden_reference() {
