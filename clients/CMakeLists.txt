@@ -29,3 +29,11 @@ target_link_libraries(vla-client PRIVATE
   absl::flags
   absl::flags_parse
   absl::flags_usage)
+
+# vla-loadgen: concurrent closed-loop episodes with latency percentiles and an isolation check.
+add_executable(vla-loadgen loadgen_main.cc loadgen.cc)
+target_link_libraries(vla-loadgen PRIVATE
+  vla_client_lib
+  absl::flags
+  absl::flags_parse
+  absl::flags_usage)
