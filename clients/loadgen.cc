@@ -36,6 +36,7 @@ struct SessionRecord {
   double decode_passes_sum = 0;
   int64_t action_values = 0;
   bool complete = false;
+  int64_t late_sends = 0;
   std::vector<absl::Status> errors;
 };
 
@@ -55,8 +56,12 @@ bool BeforeDeadline(RunState& state) {
 }
 
 // Runs one session: StartEpisode, the steps, EndEpisode. Stops at the first error.
+// `pace` > 0 is the open-loop interval between the session's steps, `first_due` its first
+// step's due time.
 void RunSession(PolicyClient& client, const LoadgenOptions& options,
-                const std::vector<vla::v1::Image>& frames, RunState& state, SessionRecord* rec) {
+                const std::vector<vla::v1::Image>& frames, RunState& state, SessionRecord* rec,
+                std::chrono::steady_clock::duration pace = {},
+                std::chrono::steady_clock::time_point first_due = {}) {
   auto fail = [&](absl::Status s) {
     rec->errors.push_back(std::move(s));
     ++state.errors;
@@ -75,7 +80,17 @@ void RunSession(PolicyClient& client, const LoadgenOptions& options,
     req.set_session_id(session);
     req.set_timestep(static_cast<uint32_t>(t));
     *req.mutable_image() = frames[t];
-    const auto begin = std::chrono::steady_clock::now();
+    auto begin = std::chrono::steady_clock::now();
+    if (pace.count() > 0) {
+      const auto due = first_due + t * pace;
+      if (begin < due) {
+        std::this_thread::sleep_until(due);
+      } else if (begin - due > std::chrono::milliseconds(1)) {
+        ++rec->late_sends;
+      }
+      begin = due;
+      if (!BeforeDeadline(state)) break;
+    }
     absl::StatusOr<vla::v1::StepResponse> reply = client.Step(req);
     const auto end = std::chrono::steady_clock::now();
     if (!reply.ok()) {
@@ -221,8 +236,16 @@ absl::StatusOr<LoadgenResult> RunLoadgen(PolicyClient& client, const LoadgenOpti
 
   std::vector<std::thread> threads;
   threads.reserve(options.sessions);
+  std::chrono::steady_clock::duration pace{};
+  if (options.rate > 0) {
+    pace = std::chrono::duration_cast<std::chrono::steady_clock::duration>(
+        std::chrono::duration<double>(options.sessions / options.rate));
+  }
   for (int i = 0; i < options.sessions; ++i) {
-    threads.emplace_back([&, i] { RunSession(client, options, frames[i], state, &records[i]); });
+    const auto first_due = start + i * pace / options.sessions;
+    threads.emplace_back([&, i, first_due] {
+      RunSession(client, options, frames[i], state, &records[i], pace, first_due);
+    });
   }
   for (std::thread& t : threads) t.join();
   const double wall_s =
@@ -238,6 +261,7 @@ absl::StatusOr<LoadgenResult> RunLoadgen(PolicyClient& client, const LoadgenOpti
   result.sessions = options.sessions;
   result.steps_per_session = options.steps;
   result.wall_s = wall_s;
+  result.target_rate = options.rate > 0 ? options.rate : 0;
   std::vector<double> e2e;
   std::map<std::string, std::vector<double>> stages;
   double reuse_sum = 0, passes_sum = 0;
@@ -258,6 +282,7 @@ absl::StatusOr<LoadgenResult> RunLoadgen(PolicyClient& client, const LoadgenOpti
     reuse_sum += rec.reuse_sum;
     passes_sum += rec.decode_passes_sum;
     action_values += rec.action_values;
+    result.late_sends += rec.late_sends;
     for (const absl::Status& s : rec.errors) count_error(s);
   }
   result.end_to_end = Summarize(e2e);
@@ -318,6 +343,9 @@ nlohmann::json LoadgenResultToJson(const LoadgenResult& r) {
       {"mean_decode_passes", r.mean_decode_passes},
       {"latency_ms", {{"end_to_end", SummaryJson(r.end_to_end)}, {"stages", stages}}},
       {"errors", {{"total", r.total_errors()}, {"by_code", errors}, {"samples", r.error_samples}}},
+      {"mode", r.target_rate > 0 ? "open_loop" : "closed_loop"},
+      {"target_rate", r.target_rate},
+      {"late_sends", r.late_sends},
       {"deadline_hit", r.deadline_hit},
       {"ok", r.ok()},
   };
@@ -337,6 +365,10 @@ std::string FormatLoadgenResult(const LoadgenResult& r) {
       "sessions %d x %d steps: %lld steps ok in %.2f s  %.2f steps/s  %.1f actions/s\n", r.sessions,
       r.steps_per_session, static_cast<long long>(r.steps_ok), r.wall_s, r.steps_per_s,
       r.actions_per_s);
+  if (r.target_rate > 0) {
+    absl::StrAppendFormat(&out, "open loop at %.2f steps/s: %lld steps sent late\n", r.target_rate,
+                          static_cast<long long>(r.late_sends));
+  }
   auto line = [](const std::string& name, const LatencySummary& s) {
     return absl::StrFormat("  %-14s p50 %9.2f  p90 %9.2f  p99 %9.2f  mean %9.2f  max %9.2f ms\n",
                            name, s.p50, s.p90, s.p99, s.mean, s.max);

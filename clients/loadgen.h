@@ -1,7 +1,7 @@
-// A load generator: N concurrent closed-loop episodes against a policy server (each session
-// sends its next Step when the previous reply arrives), with latency percentiles end to end and
-// per server stage, throughput, reuse, errors by gRPC code, and an optional isolation check
-// (each session rerun alone must give the same tokens).
+// A load generator: N concurrent episodes against a policy server, closed loop (each session
+// sends its next Step when the previous reply arrives) or open loop at a target rate, with
+// latency percentiles end to end and per server stage, throughput, reuse, errors by gRPC
+// code, and an optional isolation check (each session rerun alone must give the same tokens).
 #ifndef VLA_CLIENTS_LOADGEN_H_
 #define VLA_CLIENTS_LOADGEN_H_
 
@@ -33,8 +33,12 @@ struct LoadgenOptions {
   // Wall-clock bound of the whole run (concurrent phase plus isolation reruns): no RPC is
   // started after it. (The caller caps the client's per-RPC deadline by it too.)
   absl::Duration deadline = absl::Seconds(600);
-  // Deadline of each RPC.
-  absl::Duration rpc_timeout = absl::Seconds(60);
+  // Open loop when > 0: the target total rate in steps/s. Session i's step t is due
+  // (i + t * sessions) / rate seconds after the start; it is sent when due, or as soon as the
+  // previous reply arrives if that is later (a session's steps are sequential). End-to-end
+  // latency is then measured from the due time, so a server falling behind shows in the
+  // percentiles. 0 = closed loop.
+  double rate = 0;
   // Rerun each session alone afterwards and compare its tokens with the concurrent run's.
   bool check_isolation = false;
   // Print a progress line on stderr.
@@ -67,6 +71,8 @@ struct LoadgenResult {
   int64_t isolation_compared_steps = 0;
   std::vector<std::string> isolation_mismatches;  // "session 3 t=2: concurrent [..] solo [..]".
   bool deadline_hit = false;
+  double target_rate = 0;  // Open-loop target, steps/s; 0 = closed loop.
+  int64_t late_sends = 0;  // Open loop: steps sent after their due time (previous reply late).
 
   int64_t total_errors() const;
   bool ok() const;  // No errors, every step done, no isolation mismatch, deadline not hit.

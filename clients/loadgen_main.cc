@@ -2,7 +2,7 @@
 //
 //   vla-loadgen --server=127.0.0.1:50051 --sessions=8 --steps=5 --instruction="pick up ..."
 //       [--frames=synthetic|DIR|VIDEO] [--policy=NAME] [--decode_mode=greedy] [--unnorm_key=K]
-//       [--deadline_s=600] [--check_isolation] [--json=PATH]
+//       [--rate=STEPS_PER_S] [--deadline_s=600] [--check_isolation] [--json=PATH]
 //
 // Prints a progress line on stderr and a report on stdout; --json writes the report as one
 // JSON object. Exit codes: 0 all steps ok (and isolation ok), 1 RPC errors or cut short by the
@@ -41,6 +41,9 @@ ABSL_FLAG(std::string, encoding, "png", "Wire encoding of synthetic/video frames
 ABSL_FLAG(double, timeout_s, 60.0, "Deadline of each RPC, seconds.");
 ABSL_FLAG(double, connect_timeout_s, 10.0, "How long to wait for the connection, seconds.");
 ABSL_FLAG(double, deadline_s, 600.0, "Bound of the whole run, seconds (no RPC starts after it).");
+ABSL_FLAG(double, rate, 0,
+          "Open loop: target total steps/s, sessions staggered (latency from the due time); "
+          "0 = closed loop (each session sends its next step when the reply arrives).");
 ABSL_FLAG(bool, check_isolation, false,
           "Afterwards rerun each session alone and check that its tokens are the same.");
 ABSL_FLAG(std::string, json, "", "Write the report as JSON to this file.");
@@ -80,6 +83,8 @@ int main(int argc, char** argv) {
   if (!(deadline_s > 0) || deadline_s > 86400) return Usage("--deadline_s: (0, 86400]");
   if (!(timeout_s > 0)) return Usage("--timeout_s must be > 0");
   options.deadline = absl::Seconds(deadline_s);
+  options.rate = absl::GetFlag(FLAGS_rate);
+  if (!(options.rate >= 0) || options.rate > 1e6) return Usage("--rate: [0, 1e6]");
   options.check_isolation = absl::GetFlag(FLAGS_check_isolation);
   options.progress = absl::GetFlag(FLAGS_progress);
   options.frames = absl::GetFlag(FLAGS_frames);
@@ -141,6 +146,7 @@ int main(int argc, char** argv) {
                    {"instruction", options.start.instruction()},
                    {"unnorm_key", options.start.unnorm_key()},
                    {"deadline_s", deadline_s},
+                   {"rate", options.rate},
                    {"check_isolation", options.check_isolation}};
     std::ofstream out(json_path);
     out << j.dump(2) << "\n";
