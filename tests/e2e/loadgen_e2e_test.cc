@@ -17,21 +17,18 @@
 
 #include "absl/strings/match.h"
 #include "process_util.h"
+#include "test_server.h"
 
 namespace vla {
 namespace {
 
-using vla::testing::ChildProcess;
-using vla::testing::DescribeWaitStatus;
-using vla::testing::FileTail;
 using vla::testing::ProcessResult;
 using vla::testing::RunProcess;
+using vla::testing::ServerBinary;
+using vla::testing::TestServer;
 
-constexpr auto kReadyTimeout = std::chrono::seconds(60);
-constexpr auto kShutdownTimeout = std::chrono::seconds(30);
 constexpr auto kLoadgenTimeout = std::chrono::seconds(120);
 
-std::string ServerBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-server"; }
 std::string LoadgenBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-loadgen"; }
 
 class LoadgenE2eTest : public ::testing::Test {
@@ -43,59 +40,19 @@ class LoadgenE2eTest : public ::testing::Test {
         << ServerBinary() << " is missing: build the vla-server target";
     ASSERT_TRUE(std::filesystem::exists(LoadgenBinary()))
         << LoadgenBinary() << " is missing: build the vla-loadgen target";
-    ready_file_ = tmp_ + "/ready.json";
-    log_out_ = tmp_ + "/server.out";
-    log_err_ = tmp_ + "/server.err";
-    server_ = ChildProcess::Spawn(
-        {ServerBinary(), "--listen=127.0.0.1:0", "--metrics_listen=127.0.0.1:0",
-         "--ready_file=" + ready_file_, std::string("--model=") + VLA_DEFAULT_MODEL_DIR},
-        log_out_, log_err_);
-    ASSERT_NE(server_, nullptr) << "fork failed";
-    ASSERT_NO_FATAL_FAILURE(WaitReady());
+    server_ = std::make_unique<TestServer>(tmp_);
+    ASSERT_NO_FATAL_FAILURE(server_->WaitReady());
+    grpc_address_ = server_->grpc_address();
   }
 
   void TearDown() override {
-    if (server_ != nullptr && server_->Alive()) {
-      server_->Signal(SIGTERM);
-      const std::optional<int> status = server_->WaitFor(kShutdownTimeout);
-      EXPECT_TRUE(status.has_value()) << "server ignored SIGTERM for 30 s" << ServerLog();
-      if (status) {
-        EXPECT_TRUE(WIFEXITED(*status) && WEXITSTATUS(*status) == 0)
-            << "server after SIGTERM: " << DescribeWaitStatus(*status) << ServerLog();
-      }
-    }
-    if (HasFailure()) std::cerr << ServerLog() << "\n";
+    if (server_ != nullptr) server_->StopAndExpectCleanExit();
+    if (HasFailure() && server_ != nullptr) std::cerr << server_->Log() << "\n";
     server_.reset();
     if (!tmp_.empty() && !HasFailure()) {
       std::error_code ec;
       std::filesystem::remove_all(tmp_, ec);
     }
-  }
-
-  void WaitReady() {
-    const auto deadline = std::chrono::steady_clock::now() + kReadyTimeout;
-    while (std::chrono::steady_clock::now() < deadline) {
-      if (!server_->Alive()) {
-        FAIL() << "vla-server exited before it was ready: "
-               << DescribeWaitStatus(server_->status().value_or(0)) << ServerLog();
-      }
-      if (std::optional<std::string> text = vla::testing::ReadWholeFile(ready_file_)) {
-        const nlohmann::json j = nlohmann::json::parse(*text, nullptr, /*allow_exceptions=*/false);
-        if (j.is_object() && j.contains("grpc") && j["grpc"].is_string()) {
-          grpc_address_ = j["grpc"].get<std::string>();
-          ASSERT_TRUE(absl::StartsWith(grpc_address_, "127.0.0.1:")) << *text;
-          ASSERT_NE(grpc_address_, "127.0.0.1:0") << "ready file must hold the bound port";
-          return;
-        }
-      }
-      std::this_thread::sleep_for(std::chrono::milliseconds(50));
-    }
-    FAIL() << "no valid ready file " << ready_file_ << " within 60 s" << ServerLog();
-  }
-
-  std::string ServerLog() const {
-    return "\n--- server stderr ---\n" + FileTail(log_err_) + "\n--- server stdout ---\n" +
-           FileTail(log_out_, 1000);
   }
 
   ProcessResult RunLoadgen(std::vector<std::string> args) {
@@ -104,10 +61,7 @@ class LoadgenE2eTest : public ::testing::Test {
   }
 
   std::string tmp_;
-  std::string ready_file_;
-  std::string log_out_;
-  std::string log_err_;
-  std::unique_ptr<ChildProcess> server_;
+  std::unique_ptr<TestServer> server_;
   std::string grpc_address_;
 };
 

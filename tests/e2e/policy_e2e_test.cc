@@ -22,20 +22,20 @@
 #include "clients/overlay.h"
 #include "clients/synthetic_episode.h"
 #include "process_util.h"
+#include "test_server.h"
 
 namespace vla {
 namespace {
 
-using vla::testing::ChildProcess;
-using vla::testing::FileTail;
 using vla::testing::ProcessResult;
 using vla::testing::RunProcess;
+using vla::testing::ServerBinary;
+using vla::testing::TestServer;
 
 constexpr int kSteps = 5;
 constexpr int kVisualTokens = 256;
 const char kInstruction[] = "pick up the black bowl and place it on the plate";
 
-std::string ServerBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-server"; }
 std::string ClientBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-client"; }
 
 // The static-camera video: VLA_VTEST_AVI, else opencv-doc's copy.
@@ -43,43 +43,6 @@ std::string VtestPath() {
   if (const char* p = std::getenv("VLA_VTEST_AVI"); p != nullptr && *p) return p;
   return "/usr/share/doc/opencv-doc/examples/data/vtest.avi";
 }
-
-// One vla-server on ephemeral ports for the test's lifetime.
-class Server {
- public:
-  explicit Server(const std::string& tmp) : tmp_(tmp) {
-    ready_ = tmp + "/ready.json";
-    process_ = ChildProcess::Spawn(
-        {ServerBinary(), "--listen=127.0.0.1:0", "--metrics_listen=", "--ready_file=" + ready_,
-         std::string("--model=") + VLA_DEFAULT_MODEL_DIR},
-        tmp + "/server.out", tmp + "/server.err");
-  }
-  ~Server() {
-    if (process_ != nullptr) {
-      process_->Signal(SIGTERM);
-      (void)process_->WaitFor(std::chrono::seconds(30));
-    }
-  }
-  // The gRPC address once the ready file is written; empty (with a failure) otherwise.
-  std::string WaitReady() {
-    const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(60);
-    while (process_ != nullptr && std::chrono::steady_clock::now() < deadline) {
-      if (!process_->Alive()) break;
-      if (std::optional<std::string> text = vla::testing::ReadWholeFile(ready_)) {
-        const nlohmann::json j = nlohmann::json::parse(*text, nullptr, false);
-        if (j.is_object() && j.contains("grpc")) return j["grpc"].get<std::string>();
-      }
-      std::this_thread::sleep_for(std::chrono::milliseconds(50));
-    }
-    ADD_FAILURE() << "vla-server not ready within 60 s" << Log();
-    return "";
-  }
-  std::string Log() const { return "\n--- server stderr ---\n" + FileTail(tmp_ + "/server.err"); }
-
- private:
-  std::string tmp_, ready_;
-  std::unique_ptr<ChildProcess> process_;
-};
 
 class E2eBase : public ::testing::Test {
  protected:
@@ -91,9 +54,9 @@ class E2eBase : public ::testing::Test {
     ASSERT_TRUE(std::filesystem::exists(VtestPath()))
         << VtestPath() << " is missing: install Debian's opencv-doc (deploy/install-deps.sh) "
         << "or point VLA_VTEST_AVI at a static-camera video";
-    server_ = std::make_unique<Server>(tmp_);
-    address_ = server_->WaitReady();
-    ASSERT_FALSE(address_.empty());
+    server_ = std::make_unique<TestServer>(tmp_);
+    ASSERT_NO_FATAL_FAILURE(server_->WaitReady());
+    address_ = server_->grpc_address();
   }
   void TearDown() override {
     if (HasFailure() && server_) std::cerr << server_->Log() << "\n";
@@ -121,7 +84,7 @@ class E2eBase : public ::testing::Test {
   }
 
   std::string tmp_;
-  std::unique_ptr<Server> server_;
+  std::unique_ptr<TestServer> server_;
   std::string address_;
 };
 

@@ -32,6 +32,7 @@
 #include "clients/policy_client.h"
 #include "clients/synthetic_episode.h"
 #include "process_util.h"
+#include "test_server.h"
 #include "vla/v1/policy.pb.h"
 
 namespace vla {
@@ -39,21 +40,18 @@ namespace {
 
 using ::testing::HasSubstr;
 using vla::clients::PolicyClient;
-using vla::testing::ChildProcess;
 using vla::testing::DescribeWaitStatus;
-using vla::testing::FileTail;
 using vla::testing::ProcessResult;
 using vla::testing::RunProcess;
 
-constexpr auto kReadyTimeout = std::chrono::seconds(60);
-constexpr auto kShutdownTimeout = std::chrono::seconds(30);
 constexpr auto kClientRunTimeout = std::chrono::seconds(180);
 constexpr int kVisualTokens = 256;
 constexpr int kActionDim = 7;
 
 const char kInstruction[] = "pick up the red block";
 
-std::string ServerBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-server"; }
+using vla::testing::ServerBinary;
+using vla::testing::TestServer;
 std::string ClientBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-client"; }
 
 // CRC-32 (IEEE) as PNG chunks use it.
@@ -143,15 +141,10 @@ class ServerE2eTest : public ::testing::Test {
         << ServerBinary() << " is missing: build the vla-server target";
     ASSERT_TRUE(std::filesystem::exists(ClientBinary()))
         << ClientBinary() << " is missing: build the vla-client target";
-    ready_file_ = tmp_ + "/ready.json";
-    log_out_ = tmp_ + "/server.out";
-    log_err_ = tmp_ + "/server.err";
-    server_ = ChildProcess::Spawn(
-        {ServerBinary(), "--listen=127.0.0.1:0", "--metrics_listen=127.0.0.1:0",
-         "--ready_file=" + ready_file_, std::string("--model=") + VLA_DEFAULT_MODEL_DIR},
-        log_out_, log_err_);
-    ASSERT_NE(server_, nullptr) << "fork failed";
-    ASSERT_NO_FATAL_FAILURE(WaitReady());
+    server_ = std::make_unique<TestServer>(tmp_);
+    ASSERT_NO_FATAL_FAILURE(server_->WaitReady());
+    grpc_address_ = server_->grpc_address();
+    metrics_address_ = server_->metrics_address();
 
     clients::ClientOptions options;
     options.rpc_timeout = absl::Seconds(60);
@@ -170,13 +163,8 @@ class ServerE2eTest : public ::testing::Test {
 
   void TearDown() override {
     client_.reset();
-    if (server_ != nullptr && server_->Alive()) {
-      const std::optional<int> status = StopServer();
-      ASSERT_TRUE(status.has_value()) << "server ignored SIGTERM for 30 s" << ServerLog();
-      EXPECT_TRUE(WIFEXITED(*status) && WEXITSTATUS(*status) == 0)
-          << "server after SIGTERM: " << DescribeWaitStatus(*status) << ServerLog();
-    }
-    if (HasFailure()) std::cerr << ServerLog() << "\n";
+    if (server_ != nullptr) server_->StopAndExpectCleanExit();
+    if (HasFailure() && server_ != nullptr) std::cerr << ServerLog() << "\n";
     server_.reset();  // SIGKILLs and reaps a server that is somehow still alive.
     if (!tmp_.empty() && !HasFailure()) {
       std::error_code ec;
@@ -184,48 +172,7 @@ class ServerE2eTest : public ::testing::Test {
     }
   }
 
-  // Polls for the ready file; fails fast if the server exits first.
-  void WaitReady() {
-    const auto deadline = std::chrono::steady_clock::now() + kReadyTimeout;
-    while (std::chrono::steady_clock::now() < deadline) {
-      if (!server_->Alive()) {
-        FAIL() << "vla-server exited before it was ready: "
-               << DescribeWaitStatus(server_->status().value_or(0)) << ServerLog();
-      }
-      if (std::optional<std::string> text = vla::testing::ReadWholeFile(ready_file_)) {
-        const nlohmann::json j = nlohmann::json::parse(*text, nullptr, /*allow_exceptions=*/false);
-        if (j.is_object() && j.contains("grpc") && j["grpc"].is_string() && j.contains("metrics") &&
-            j["metrics"].is_string()) {
-          grpc_address_ = j["grpc"].get<std::string>();
-          metrics_address_ = j["metrics"].get<std::string>();
-          ASSERT_TRUE(absl::StartsWith(grpc_address_, "127.0.0.1:")) << *text;
-          ASSERT_TRUE(absl::StartsWith(metrics_address_, "127.0.0.1:")) << *text;
-          ASSERT_NE(grpc_address_, "127.0.0.1:0") << "ready file must hold the bound port";
-          ASSERT_NE(metrics_address_, "127.0.0.1:0") << "ready file must hold the bound port";
-          return;
-        }
-      }
-      std::this_thread::sleep_for(std::chrono::milliseconds(50));
-    }
-    FAIL() << "no valid ready file " << ready_file_ << " within 60 s" << ServerLog();
-  }
-
-  // SIGTERM, then waits; SIGKILL if it did not exit. Returns the wait status if it exited
-  // within kShutdownTimeout of the SIGTERM.
-  std::optional<int> StopServer() {
-    server_->Signal(SIGTERM);
-    std::optional<int> status = server_->WaitFor(kShutdownTimeout);
-    if (!status) {
-      server_->Signal(SIGKILL);
-      (void)server_->WaitFor(std::chrono::seconds(10));
-    }
-    return status;
-  }
-
-  std::string ServerLog() const {
-    return "\n--- server stderr ---\n" + FileTail(log_err_) + "\n--- server stdout ---\n" +
-           FileTail(log_out_, 1000);
-  }
+  std::string ServerLog() const { return server_ != nullptr ? server_->Log() : ""; }
 
   vla::v1::StartEpisodeRequest StartRequest() const {
     vla::v1::StartEpisodeRequest req;
@@ -248,10 +195,7 @@ class ServerE2eTest : public ::testing::Test {
   }
 
   std::string tmp_;
-  std::string ready_file_;
-  std::string log_out_;
-  std::string log_err_;
-  std::unique_ptr<ChildProcess> server_;
+  std::unique_ptr<TestServer> server_;
   std::string grpc_address_;
   std::string metrics_address_;
   std::unique_ptr<PolicyClient> client_;
@@ -550,7 +494,7 @@ TEST_F(ServerE2eTest, StreamEpisodeErrorFinishesTheStream) {
 
 TEST_F(ServerE2eTest, SigtermStopsTheServer) {
   client_.reset();
-  const std::optional<int> status = StopServer();
+  const std::optional<int> status = server_->Stop();
   ASSERT_TRUE(status.has_value()) << "server ignored SIGTERM for 30 s" << ServerLog();
   EXPECT_TRUE(WIFEXITED(*status)) << DescribeWaitStatus(*status) << ServerLog();
   EXPECT_EQ(WEXITSTATUS(*status), 0) << DescribeWaitStatus(*status) << ServerLog();
