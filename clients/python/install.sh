@@ -20,6 +20,7 @@ venv="${VLA_PY_CLIENT_VENV:-$HOME/.cache/vla-python-client-venv}"
 py=/usr/bin/python3
 t0=$SECONDS
 say() { echo "install-python-client: $*"; }
+. "$repo/deploy/lib/pinned_venv.sh"
 
 DEB_PACKAGES=(python3 python3-venv python3-numpy python3-pil)
 missing=()
@@ -39,29 +40,7 @@ if [[ ${#missing[@]} -gt 0 ]]; then
     || { say "apt-get install failed"; exit 75; }
 fi
 
-stamp_want="$(sha256sum "$req" | cut -d' ' -f1)"
-stamp="$venv/.vla-python-client-stamp"
-if [[ -x "$venv/bin/python" && -f "$stamp" && "$(cat "$stamp")" == "$stamp_want" ]]; then
-  say "venv present at $venv (pins unchanged)"
-else
-  if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import sys; assert sys.base_prefix == "/usr"' 2>/dev/null; then
-    rm -rf "$venv"
-    say "python3 -m venv --system-site-packages $venv"
-    mkdir -p "$(dirname "$venv")"
-    "$py" -m venv --system-site-packages "$venv"
-  fi
-  say "pip install --no-deps -r ${req#"$repo/"}"
-  if ! timeout 600 "$venv/bin/python" -m pip install --disable-pip-version-check --no-input \
-      --no-deps --only-binary=:all: --timeout 60 --retries 2 -r "$req"; then
-    if ! timeout 30 "$venv/bin/python" -c 'import urllib.request as u; u.urlopen("https://pypi.org/simple/grpcio/", timeout=20)' 2>/dev/null; then
-      say "PyPI is not reachable"
-      exit 75
-    fi
-    say "pip install failed"
-    exit 1
-  fi
-  echo "$stamp_want" >"$stamp"
-fi
+pinned_venv "$venv" "$py" "$req" .vla-python-client-stamp "" grpcio 600
 
 # Build from a copy, so that the checkout gets no build/ or *.egg-info.
 tmp="$(mktemp -d)"

@@ -21,6 +21,7 @@ venv="${VLA_REFERENCE_VENV:-$HOME/.cache/vla-reference-venv}"
 py=/usr/bin/python3
 t0=$SECONDS
 say() { echo "install-reference: $*"; }
+. "$here/../../deploy/lib/pinned_venv.sh"
 
 DEB_PACKAGES=(
   python3 python3-venv python3-torch python3-torchvision python3-numpy python3-pil
@@ -59,29 +60,7 @@ fi
 say "Debian torch $deb_torch ($py $("$py" -c 'import platform; print(platform.python_version())'))"
 
 # --- 2. virtual environment with the PyPI pins -------------------------------------------------
-stamp_want="$(sha256sum "$req" | cut -d' ' -f1) torch=$deb_torch"
-stamp="$venv/.vla-reference-stamp"
-if [[ -x "$venv/bin/python" && -f "$stamp" && "$(cat "$stamp")" == "$stamp_want" ]]; then
-  say "venv present at $venv (pins unchanged)"
-else
-  if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import sys; assert sys.base_prefix == "/usr"' 2>/dev/null; then
-    rm -rf "$venv"
-    say "python3 -m venv --system-site-packages $venv"
-    mkdir -p "$(dirname "$venv")"
-    "$py" -m venv --system-site-packages "$venv"
-  fi
-  say "pip install --no-deps -r ${req#"$PWD/"}"
-  if ! timeout 900 "$venv/bin/python" -m pip install --disable-pip-version-check --no-input \
-      --no-deps --only-binary=:all: --timeout 60 --retries 2 -r "$req"; then
-    if ! timeout 30 "$venv/bin/python" -c 'import urllib.request as u; u.urlopen("https://pypi.org/simple/timm/", timeout=20)' 2>/dev/null; then
-      say "PyPI is not reachable"
-      exit 75
-    fi
-    say "pip install failed"
-    exit 1
-  fi
-  echo "$stamp_want" >"$stamp"
-fi
+pinned_venv "$venv" "$py" "$req" .vla-reference-stamp "torch=$deb_torch" timm 900
 
 # --- 3. check: every pin installed, every library imports, torch is Debian's ------------------
 "$venv/bin/python" - "$req" <<'PY'
