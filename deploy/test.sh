@@ -28,25 +28,36 @@ step "ctest"
 # --- The Python client (clients/python) against the real vla-server ---------------------------
 # VLA_PYTHON_CLIENT=auto (default): skipped, with a message, only when the Debian archive or PyPI
 # cannot be reached; =require: fail then instead; =off: skip it.
+# install_env SCRIPT TIMEOUT_S MODE WHAT: runs an environment installer whose status 75 (or a
+# timeout) means "the Debian archive or PyPI is unreachable". Returns 0 when ready, 2 when that
+# happened under MODE=auto (the caller skips its tests, saying so), 1 on any failure (also
+# unreachable under MODE=require).
+install_env() {
+  local script=$1 limit=$2 mode=$3 what=$4 rc=0
+  step "$script"
+  timeout "$limit" "$script" || rc=$?
+  if [[ $rc -eq 75 || $rc -eq 124 ]]; then
+    if [[ "$mode" == require ]]; then
+      echo "test.sh: $what cannot be installed (status $rc) and is required"
+      return 1
+    fi
+    step "$what SKIPPED: the Debian archive or PyPI is unreachable (status $rc)"
+    return 2
+  elif [[ $rc -ne 0 ]]; then
+    echo "test.sh: $script failed (status $rc)"
+    return 1
+  fi
+}
+
 python_client() {
   local mode="${VLA_PYTHON_CLIENT:-auto}" rc=0
   if [[ "$mode" == off ]]; then
     step "Python client tests skipped (VLA_PYTHON_CLIENT=off)"
     return 0
   fi
-  step "clients/python/install.sh"
-  timeout 900 clients/python/install.sh || rc=$?
-  if [[ $rc -eq 75 || $rc -eq 124 ]]; then
-    if [[ "$mode" == require ]]; then
-      echo "test.sh: the Python client environment cannot be installed (status $rc), VLA_PYTHON_CLIENT=require"
-      return 1
-    fi
-    step "Python client tests SKIPPED: the Debian archive or PyPI is unreachable (status $rc)"
-    return 0
-  elif [[ $rc -ne 0 ]]; then
-    echo "test.sh: clients/python/install.sh failed (status $rc)"
-    return 1
-  fi
+  install_env clients/python/install.sh 900 "$mode" "the Python client environment" || rc=$?
+  [[ $rc -eq 2 ]] && return 0
+  [[ $rc -ne 0 ]] && return 1
   local py="${VLA_PY_CLIENT_VENV:-$HOME/.cache/vla-python-client-venv}/bin/python"
   step "pytest clients/python/tests (vla-server from $BUILD_DIR)"
   VLA_BUILD_DIR="$(cd "$BUILD_DIR" && pwd)" timeout 600 "$py" -m pytest -v -p no:cacheprovider \
@@ -67,19 +78,10 @@ golden_reference() {
     step "golden regeneration skipped (VLA_REFERENCE=off)"
     return 0
   fi
-  step "tests/golden/install-reference.sh"
-  timeout 1800 tests/golden/install-reference.sh || rc=$?
-  if [[ $rc -eq 75 || $rc -eq 124 ]]; then
-    if [[ "$reference" == require ]]; then
-      echo "test.sh: the reference environment cannot be installed (status $rc), VLA_REFERENCE=require"
-      return 1
-    fi
-    step "golden regeneration SKIPPED: the Debian archive or PyPI is unreachable (status $rc)"
-    return 0
-  elif [[ $rc -ne 0 ]]; then
-    echo "test.sh: tests/golden/install-reference.sh failed (status $rc)"
-    return 1
-  fi
+  install_env tests/golden/install-reference.sh 1800 "$reference" "the golden reference environment" \
+    || rc=$?
+  [[ $rc -eq 2 ]] && return 0
+  [[ $rc -ne 0 ]] && return 1
   local ref_py="${VLA_REFERENCE_VENV:-$HOME/.cache/vla-reference-venv}/bin/python"
   step "unit tests of make_golden.py's helpers"
   timeout 300 "$ref_py" -m unittest tests/golden/test_make_golden_helpers.py
