@@ -26,6 +26,7 @@ if(VLA_BUILD_SERVER)
   find_library(GRPCPP_REFLECTION_LIB grpc++_reflection REQUIRED)
   find_program(GRPC_CPP_PLUGIN grpc_cpp_plugin REQUIRED)
   find_package(prometheus-cpp CONFIG REQUIRED)
+  find_package(OpenSSL REQUIRED)  # server/auth.cc: PEM checks, token digests
 endif()
 
 if(VLA_BUILD_TESTS)

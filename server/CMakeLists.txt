@@ -1,11 +1,11 @@
 # vla_server_lib: the gRPC service, engine worker, sessions, image checks and metrics.
 add_library(vla_server_lib STATIC
-  engine_worker.cc image_decoder.cc metrics.cc policy_service.cc step_planner.cc
+  auth.cc engine_worker.cc image_decoder.cc metrics.cc policy_service.cc step_planner.cc
   stream_reactor.cc)
 target_include_directories(vla_server_lib PUBLIC ${CMAKE_SOURCE_DIR})
 target_link_libraries(vla_server_lib
   PUBLIC vla_proto vla_engine vla_selection vla_opencv PkgConfig::GRPCPP
-         prometheus-cpp::core absl::status absl::statusor absl::strings)
+         prometheus-cpp::core OpenSSL::Crypto absl::status absl::statusor absl::strings)
 target_compile_options(vla_server_lib PRIVATE -Wall -Wextra -Wno-unused-parameter)
 
 add_executable(vla-server main.cc)

@@ -55,6 +55,7 @@ struct EngineWorker::Job {
   enum Kind { kStart, kStep, kPredict, kEnd } kind;
   EpisodeConfig config;
   std::string session_id;
+  std::string owner;  // kStep / kEnd: the caller's identity
   int timestep = 0;
   openvla::RgbImage frame;
   double decode_image_ms = 0;
@@ -147,10 +148,11 @@ void EngineWorker::SubmitStart(EpisodeConfig config, Callback<StartReply> done) 
 
 void EngineWorker::SubmitStep(std::string session_id, int timestep, openvla::RgbImage frame,
                               double decode_image_ms, Clock::time_point received,
-                              Callback<StepReply> done) {
+                              Callback<StepReply> done, std::string owner) {
   auto job = std::make_unique<Job>();
   job->kind = Job::kStep;
   job->session_id = std::move(session_id);
+  job->owner = std::move(owner);
   job->timestep = timestep;
   job->frame = std::move(frame);
   job->decode_image_ms = decode_image_ms;
@@ -174,10 +176,12 @@ void EngineWorker::SubmitPredict(std::string instruction, std::string unnorm_key
   Enqueue(std::move(job));
 }
 
-void EngineWorker::SubmitEnd(std::string session_id, Callback<EndReply> done) {
+void EngineWorker::SubmitEnd(std::string session_id, Callback<EndReply> done,
+                             std::string owner) {
   auto job = std::make_unique<Job>();
   job->kind = Job::kEnd;
   job->session_id = std::move(session_id);
+  job->owner = std::move(owner);
   job->end_done = std::move(done);
   Enqueue(std::move(job));
 }
@@ -268,14 +272,21 @@ void EngineWorker::RunStart(Job& job) {
   job.start_done(std::move(reply));
 }
 
-void EngineWorker::RunEnd(Job& job) {
-  auto it = sessions_.find(job.session_id);
-  if (it == sessions_.end()) {
-    return job.Fail(expired_.count(job.session_id)
-                        ? absl::NotFoundError(absl::StrCat("session ", job.session_id, " expired"))
-                        : absl::NotFoundError(absl::StrCat("unknown session ", job.session_id)));
+absl::StatusOr<EngineWorker::SessionRecord*> EngineWorker::FindSession(const std::string& id,
+                                                                        const std::string& owner) {
+  auto it = sessions_.find(id);
+  if (it != sessions_.end() && it->second->config.owner == owner) return it->second.get();
+  auto expired = expired_.find(id);
+  if (expired != expired_.end() && expired->second.owner == owner) {
+    return absl::NotFoundError(absl::StrCat("session ", id, " expired"));
   }
-  SessionRecord& r = *it->second;
+  return absl::NotFoundError(absl::StrCat("unknown session ", id));
+}
+
+void EngineWorker::RunEnd(Job& job) {
+  absl::StatusOr<SessionRecord*> found = FindSession(job.session_id, job.owner);
+  if (!found.ok()) return job.Fail(found.status());
+  SessionRecord& r = **found;
   EndReply reply;
   reply.session_id = r.id;
   reply.steps = r.reuse.next_t;
@@ -285,7 +296,7 @@ void EngineWorker::RunEnd(Job& job) {
   }
   reply.total_prefill_flops = r.sum_prefill;
   reply.total_full_prefill_flops = r.sum_full;
-  sessions_.erase(it);
+  sessions_.erase(job.session_id);
   if (metrics_) metrics_->SessionEvent("ended");
   job.end_done(std::move(reply));
 }
@@ -294,7 +305,7 @@ void EngineWorker::Expire() {
   const auto now = Clock::now();
   for (auto it = sessions_.begin(); it != sessions_.end();) {
     if (now - it->second->last_used > options_.session_ttl) {
-      expired_[it->first] = now;
+      expired_[it->first] = {now, it->second->config.owner};
       it = sessions_.erase(it);
       if (metrics_) metrics_->SessionEvent("expired");
     } else {
@@ -303,7 +314,7 @@ void EngineWorker::Expire() {
   }
   // Remember expired ids for one more TTL so that their error says "expired".
   for (auto it = expired_.begin(); it != expired_.end();) {
-    it = now - it->second > options_.session_ttl ? expired_.erase(it) : std::next(it);
+    it = now - it->second.at > options_.session_ttl ? expired_.erase(it) : std::next(it);
   }
 }
 
@@ -332,14 +343,12 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
       job->temp->config = job->config;
       rec = job->temp.get();
     } else {
-      auto it = sessions_.find(job->session_id);
-      if (it == sessions_.end()) {
-        job->Fail(expired_.count(job->session_id)
-                      ? absl::NotFoundError(absl::StrCat("session ", job->session_id, " expired"))
-                      : absl::NotFoundError(absl::StrCat("unknown session ", job->session_id)));
+      absl::StatusOr<SessionRecord*> found = FindSession(job->session_id, job->owner);
+      if (!found.ok()) {
+        job->Fail(found.status());
         continue;
       }
-      rec = it->second.get();
+      rec = *found;
       rec->last_used = t_start;
       if (rec->state == SessionState::kEnded) {
         job->Fail(absl::FailedPreconditionError(absl::StrCat("session ", rec->id, " has ended")));

@@ -48,11 +48,14 @@ class EngineWorker {
 
   void SubmitStart(EpisodeConfig config, Callback<StartReply> done);
   // `frame` is already 224x224. `received` is when the RPC arrived (for the queue/total stages).
+  // `owner`: the caller's identity; a session started by another identity (EpisodeConfig::owner)
+  // answers NOT_FOUND with the message of an unknown id (SubmitEnd too).
   void SubmitStep(std::string session_id, int timestep, openvla::RgbImage frame,
-                  double decode_image_ms, Clock::time_point received, Callback<StepReply> done);
+                  double decode_image_ms, Clock::time_point received, Callback<StepReply> done,
+                  std::string owner = "");
   void SubmitPredict(std::string instruction, std::string unnorm_key, openvla::RgbImage frame,
                      double decode_image_ms, Clock::time_point received, Callback<StepReply> done);
-  void SubmitEnd(std::string session_id, Callback<EndReply> done);
+  void SubmitEnd(std::string session_id, Callback<EndReply> done, std::string owner = "");
 
  private:
   struct SessionRecord;
@@ -63,6 +66,10 @@ class EngineWorker {
   void RunStart(Job& job);
   void RunEnd(Job& job);
   void RunSteps(std::vector<Job*>& steps);
+  // The live session `id` if `owner` started it; else NOT_FOUND, the same for an unknown id
+  // and for another identity's session ("expired" only to the identity that owned it).
+  // Called on the engine thread.
+  absl::StatusOr<SessionRecord*> FindSession(const std::string& id, const std::string& owner);
   void Expire();
   void UpdateGauges();
 
@@ -76,7 +83,11 @@ class EngineWorker {
   std::thread thread_;
   // Engine-thread state.
   std::map<std::string, std::unique_ptr<SessionRecord>> sessions_;
-  std::map<std::string, Clock::time_point> expired_;  // recently expired ids, for the message
+  struct ExpiredSession {
+    Clock::time_point at;
+    std::string owner;
+  };
+  std::map<std::string, ExpiredSession> expired_;  // recently expired ids, for the message
   // Input embeddings captured during the running Pipeline::Step, one entry per batch item
   // (empty when no item wants them).
   struct EmbedCapture {

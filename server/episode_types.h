@@ -18,6 +18,9 @@ struct EpisodeConfig {
   std::string instruction;
   std::string unnorm_key;   // may be empty: the model's only key
   std::string session_id;   // may be empty: the server picks one
+  // The identity that starts the session (server/auth.h). Steps and EndEpisode of any other
+  // identity answer NOT_FOUND exactly as for an unknown id.
+  std::string owner;
   selection::PolicyKind policy = selection::PolicyKind::kInfoEntropy;
   selection::PolicyParams params;
   int max_reuse_age = 0;    // 0: no cap

@@ -16,6 +16,7 @@
 #include "absl/strings/str_cat.h"
 #include "engine/backend.h"
 #include "engine/openvla/pipeline.h"
+#include "server/auth.h"
 #include "server/engine_worker.h"
 #include "server/metrics.h"
 #include "server/policy_service.h"
@@ -41,6 +42,15 @@ ABSL_FLAG(int, max_batch, 8, "most Steps of distinct sessions run as one batch")
 ABSL_FLAG(std::string, default_policy, "infoentropy", "policy when a request leaves it unset");
 ABSL_FLAG(std::string, ready_file, "",
           "when serving, write {\"grpc\": HOST:PORT, \"metrics\": HOST:PORT} to this file");
+ABSL_FLAG(std::string, tls_cert, "",
+          "PEM certificate chain of the gRPC port (with --tls_key: TLS; the metrics port stays "
+          "plain HTTP)");
+ABSL_FLAG(std::string, tls_key, "", "PEM private key (unencrypted) of --tls_cert");
+ABSL_FLAG(std::string, tls_client_ca, "",
+          "PEM CA certificate(s): mutual TLS, every client must present a certificate it signed");
+ABSL_FLAG(std::string, auth_tokens_file, "",
+          "bearer tokens, one \"IDENTITY TOKEN\" per line ('#' comments); every RPC must then "
+          "send \"authorization: Bearer TOKEN\"");
 
 namespace {
 
@@ -59,6 +69,20 @@ int main(int argc, char** argv) {
   absl::ParseCommandLine(argc, argv);
   std::signal(SIGINT, OnSignal);
   std::signal(SIGTERM, OnSignal);
+
+  // Security files are checked before the model loads, so that a bad one fails fast.
+  auto credentials = vla::server::MakeServerCredentials({absl::GetFlag(FLAGS_tls_cert),
+                                                         absl::GetFlag(FLAGS_tls_key),
+                                                         absl::GetFlag(FLAGS_tls_client_ca)});
+  if (!credentials.ok()) return Fail(credentials.status());
+  vla::server::Authenticator authenticator;
+  size_t num_tokens = 0;
+  if (const std::string path = absl::GetFlag(FLAGS_auth_tokens_file); !path.empty()) {
+    auto tokens = vla::server::LoadAuthTokensFile(path);
+    if (!tokens.ok()) return Fail(tokens.status());
+    num_tokens = tokens->size();
+    authenticator = vla::server::Authenticator(*tokens);
+  }
 
   auto policy = vla::selection::ParsePolicyKind(absl::GetFlag(FLAGS_default_policy));
   if (!policy.ok()) return Fail(policy.status());
@@ -91,6 +115,7 @@ int main(int argc, char** argv) {
   sopts.image_limits.max_side = absl::GetFlag(FLAGS_max_image_side);
   sopts.image_limits.max_pixels = absl::GetFlag(FLAGS_max_image_pixels);
   sopts.model_name = std::filesystem::path(popts.model_dir).filename().string();
+  sopts.authenticator = std::move(authenticator);
   vla::server::PolicyServiceImpl service(sopts, &worker, &metrics);
 
   grpc::EnableDefaultHealthCheckService(true);
@@ -98,7 +123,7 @@ int main(int argc, char** argv) {
   grpc::ServerBuilder builder;
   int bound_port = 0;
   const std::string listen = absl::GetFlag(FLAGS_listen);
-  builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &bound_port);
+  builder.AddListeningPort(listen, *credentials, &bound_port);
   builder.SetMaxReceiveMessageSize(static_cast<int>(absl::GetFlag(FLAGS_max_receive_message_bytes)));
   // Request decompression is off: a compressed request could expand past the size limit.
   builder.AddChannelArgument(GRPC_ARG_ENABLE_PER_MESSAGE_DECOMPRESSION, 0);
@@ -111,6 +136,15 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "vla-server: serving %s on %s (model %s, device %s), metrics on %s\n",
                "vla.v1.PolicyService", grpc_addr.c_str(), popts.model_dir.c_str(),
                worker.model_info().device.c_str(), metrics.bound_address().c_str());
+  const bool tls = !absl::GetFlag(FLAGS_tls_cert).empty();
+  std::fprintf(stderr, "vla-server: gRPC port: %s%s, %s\n", tls ? "TLS" : "plaintext",
+               absl::GetFlag(FLAGS_tls_client_ca).empty() ? "" : ", client certificates required",
+               num_tokens > 0 ? absl::StrCat("bearer tokens required (", num_tokens, ")").c_str()
+                              : "no bearer token required");
+  if (num_tokens > 0 && !tls) {
+    std::fprintf(stderr, "vla-server: warning: bearer tokens over plaintext gRPC (use --tls_cert "
+                         "unless a TLS proxy or loopback carries the traffic)\n");
+  }
   const std::string ready = absl::GetFlag(FLAGS_ready_file);
   if (!ready.empty()) {
     const std::string tmp = ready + ".tmp";

@@ -178,6 +178,17 @@ void FillStepResponse(const StepReply& r, pb::StepResponse* out) {
 PolicyServiceImpl::PolicyServiceImpl(ServiceOptions options, EngineWorker* worker, Metrics* metrics)
     : options_(std::move(options)), worker_(worker), metrics_(metrics) {}
 
+bool PolicyServiceImpl::Admit(grpc::CallbackServerContext* ctx, grpc::ServerUnaryReactor* reactor,
+                              const char* rpc, std::string* identity) const {
+  absl::StatusOr<std::string> id = Identify(*ctx);
+  if (!id.ok()) {
+    FinishRpc(reactor, rpc, id.status(), metrics_);
+    return false;
+  }
+  *identity = std::move(*id);
+  return true;
+}
+
 absl::StatusOr<openvla::RgbImage> PolicyServiceImpl::ToFrame(const pb::Image& image,
                                                              double* decode_ms) const {
   const auto t0 = Clock::now();
@@ -226,6 +237,8 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::GetModelInfo(grpc::CallbackServerCo
                                                           const pb::GetModelInfoRequest*,
                                                           pb::GetModelInfoResponse* resp) {
   auto* reactor = ctx->DefaultReactor();
+  std::string identity;
+  if (!Admit(ctx, reactor, "GetModelInfo", &identity)) return reactor;
   const openvla::ModelInfo& m = worker_->model_info();
   resp->set_model_name(options_.model_name);
   resp->set_model_dir(m.model_dir);
@@ -254,6 +267,8 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::Predict(grpc::CallbackServerContext
                                                      const pb::PredictRequest* req,
                                                      pb::PredictResponse* resp) {
   auto* reactor = ctx->DefaultReactor();
+  std::string identity;
+  if (!Admit(ctx, reactor, "Predict", &identity)) return reactor;
   const auto received = Clock::now();
   double decode_ms = 0;
   auto frame = ToFrame(req->image(), &decode_ms);
@@ -280,11 +295,14 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::StartEpisode(grpc::CallbackServerCo
                                                           const pb::StartEpisodeRequest* req,
                                                           pb::StartEpisodeResponse* resp) {
   auto* reactor = ctx->DefaultReactor();
+  std::string identity;
+  if (!Admit(ctx, reactor, "StartEpisode", &identity)) return reactor;
   auto config = ToEpisodeConfig(*req);
   if (!config.ok()) {
     FinishRpc(reactor, "StartEpisode", config.status(), metrics_);
     return reactor;
   }
+  config->owner = std::move(identity);
   Metrics* metrics = metrics_;
   worker_->SubmitStart(std::move(*config), [reactor, resp, metrics](absl::StatusOr<StartReply> r) {
     if (r.ok()) FillStartResponse(*r, resp);
@@ -297,6 +315,8 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::Step(grpc::CallbackServerContext* c
                                                   const pb::StepRequest* req,
                                                   pb::StepResponse* resp) {
   auto* reactor = ctx->DefaultReactor();
+  std::string identity;
+  if (!Admit(ctx, reactor, "Step", &identity)) return reactor;
   const auto received = Clock::now();
   if (req->session_id().empty()) {
     FinishRpc(reactor, "Step", absl::InvalidArgumentError("session_id is empty"), metrics_);
@@ -313,7 +333,7 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::Step(grpc::CallbackServerContext* c
                       decode_ms, received, [reactor, resp, metrics](absl::StatusOr<StepReply> r) {
                         if (r.ok()) FillStepResponse(*r, resp);
                         FinishRpc(reactor, "Step", r.status(), metrics);
-                      });
+                      }, std::move(identity));
   return reactor;
 }
 
@@ -321,6 +341,8 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::EndEpisode(grpc::CallbackServerCont
                                                         const pb::EndEpisodeRequest* req,
                                                         pb::EndEpisodeResponse* resp) {
   auto* reactor = ctx->DefaultReactor();
+  std::string identity;
+  if (!Admit(ctx, reactor, "EndEpisode", &identity)) return reactor;
   Metrics* metrics = metrics_;
   worker_->SubmitEnd(req->session_id(), [reactor, resp, metrics](absl::StatusOr<EndReply> r) {
     if (r.ok()) {
@@ -332,7 +354,7 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::EndEpisode(grpc::CallbackServerCont
       resp->set_mean_step_ms(r->mean_step_ms);
     }
     FinishRpc(reactor, "EndEpisode", r.status(), metrics);
-  });
+  }, std::move(identity));
   return reactor;
 }
 

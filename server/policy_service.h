@@ -5,6 +5,7 @@
 
 #include <memory>
 
+#include "server/auth.h"
 #include "server/engine_worker.h"
 #include "server/image_decoder.h"
 #include "server/metrics.h"
@@ -15,6 +16,9 @@ namespace vla::server {
 struct ServiceOptions {
   ImageLimits image_limits;
   std::string model_name = "openvla";
+  // Who is calling (server/auth.h); default-constructed: no token required. Every
+  // PolicyService RPC identifies its caller first; a session answers only to its starter.
+  Authenticator authenticator;
 };
 
 class PolicyServiceImpl final : public vla::v1::PolicyService::CallbackService {
@@ -42,10 +46,19 @@ class PolicyServiceImpl final : public vla::v1::PolicyService::CallbackService {
   // Shared by the unary and streaming paths.
   absl::StatusOr<EpisodeConfig> ToEpisodeConfig(const vla::v1::StartEpisodeRequest& req) const;
   absl::StatusOr<openvla::RgbImage> ToFrame(const vla::v1::Image& image, double* decode_ms) const;
+  // The caller's identity, or UNAUTHENTICATED (see Authenticator::Identify).
+  absl::StatusOr<std::string> Identify(const grpc::CallbackServerContext& ctx) const {
+    return options_.authenticator.Identify(ctx);
+  }
   EngineWorker* worker() const { return worker_; }
   Metrics* metrics() const { return metrics_; }
 
  private:
+  // Identifies the caller into `identity`; when that fails, finishes the RPC with the error
+  // (counted and logged as `rpc`) and returns false.
+  bool Admit(grpc::CallbackServerContext* ctx, grpc::ServerUnaryReactor* reactor, const char* rpc,
+             std::string* identity) const;
+
   ServiceOptions options_;
   EngineWorker* worker_;
   Metrics* metrics_;

@@ -15,7 +15,16 @@ namespace pb = vla::v1;
 class StreamReactor final
     : public grpc::ServerBidiReactor<pb::StreamEpisodeRequest, pb::StreamEpisodeResponse> {
  public:
-  explicit StreamReactor(PolicyServiceImpl* service) : service_(service) { StartRead(&request_); }
+  // `identity`: the caller's (PolicyServiceImpl::Identify); an error finishes the stream at once.
+  StreamReactor(PolicyServiceImpl* service, absl::StatusOr<std::string> identity)
+      : service_(service) {
+    if (!identity.ok()) {
+      EndAndFinish(identity.status());
+      return;
+    }
+    identity_ = std::move(*identity);
+    StartRead(&request_);
+  }
 
   void OnReadDone(bool ok) override {
     if (!ok) {  // client half-closed (or the call broke): end the episode
@@ -28,6 +37,7 @@ class StreamReactor final
       }
       auto config = service_->ToEpisodeConfig(request_.start());
       if (!config.ok()) return EndAndFinish(config.status());
+      config->owner = identity_;
       service_->worker()->SubmitStart(std::move(*config), [this](absl::StatusOr<StartReply> r) {
         if (!r.ok()) return EndAndFinish(r.status());
         session_id_ = r->session_id;
@@ -55,7 +65,7 @@ class StreamReactor final
                                      response_.Clear();
                                      FillStepResponse(*r, response_.mutable_step());
                                      StartWrite(&response_);
-                                   });
+                                   }, identity_);
   }
 
   void OnWriteDone(bool ok) override {
@@ -83,20 +93,21 @@ class StreamReactor final
     session_id_.clear();
     service_->worker()->SubmitEnd(id, [this, status](absl::StatusOr<EndReply>) {
       Finish(ToGrpcStatus(status));
-    });
+    }, identity_);
   }
 
   PolicyServiceImpl* service_;
   pb::StreamEpisodeRequest request_;
   pb::StreamEpisodeResponse response_;
   std::string session_id_;
+  std::string identity_;
 };
 
 }  // namespace
 
 grpc::ServerBidiReactor<pb::StreamEpisodeRequest, pb::StreamEpisodeResponse>*
-PolicyServiceImpl::StreamEpisode(grpc::CallbackServerContext*) {
-  return new StreamReactor(this);
+PolicyServiceImpl::StreamEpisode(grpc::CallbackServerContext* ctx) {
+  return new StreamReactor(this, Identify(*ctx));
 }
 
 }  // namespace vla::server
