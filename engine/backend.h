@@ -120,6 +120,25 @@ class Backend {
   // Per row: index of the maximum; ties go to the lowest index. Values are first rounded to
   // bf16 when `round_bf16` (the reference's logits are bf16).
   virtual absl::StatusOr<std::vector<int32_t>> ArgmaxRows(const Tensor& x, bool round_bf16) = 0;
+
+  // Graph scopes: the ops issued between BeginGraph(key) and EndGraph() form one unit that a
+  // backend may capture once and replay (CUDA graphs; the CPU backend runs them as usual).
+  // The caller's contract, per key: every scope issues the same ops, in the same order, on
+  // tensors of the same shapes and addresses (weights, caches, tensors allocated inside the
+  // scope); only the contents of host spans (ids, positions, DecodeSession fields) may change,
+  // and a key mask's length only within a small bucket. Tensors allocated inside a scope are
+  // valid until the next scope of the same key begins. No Upload, Download, ArgmaxRows or
+  // Synchronize inside a scope (they fail and abort it).
+  // BeginGraph returns false when no scope was opened (unsupported, disabled, nested): the ops
+  // run as usual and EndGraph must not be called. EndGraph returns OK when the ops ran (or were
+  // launched), ABORTED when nothing of the scope ran (it diverged from the key's recorded
+  // layout, or the capture failed): the caller reruns the ops without a scope.
+  virtual bool BeginGraph(uint64_t key) { return false; }
+  virtual absl::Status EndGraph() { return absl::FailedPreconditionError("no graph scope"); }
+  struct GraphStats {
+    int64_t captures = 0, replays = 0, aborts = 0;
+  };
+  virtual GraphStats graph_stats() const { return {}; }
 };
 
 std::unique_ptr<Backend> MakeCpuBackend();
@@ -130,6 +149,9 @@ std::unique_ptr<Backend> MakeCpuBackend();
 struct CudaBackendOptions {
   // GEMMs with M <= 8 on the skinny GEMV kernel (false: every GEMM on cuBLASLt; for comparison).
   bool skinny_gemv = true;
+  // Graph scopes (Backend::BeginGraph) captured as CUDA graphs, at most this many kept (LRU);
+  // 0 turns them off (every scope returns false).
+  int max_graphs = 32;
 };
 absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index,
                                                         const CudaBackendOptions& options = {});

@@ -9,6 +9,9 @@
 // - GEMMs with M <= 8 (decode) run on our skinny kernel (kernels_gemv.cu); the others on
 //   cuBLASLt (bias fused as an epilogue), with one cached descriptor set and heuristic
 //   algorithm per shape/stride/alignment.
+// - Graph scopes (BeginGraph/EndGraph) record, capture and replay CUDA graphs through
+//   cuda::GraphScopes (graph_scopes.h): inside a replayed scope the ops only stage their host
+//   arrays and take their memory from the graph's arena; nothing is launched until EndGraph.
 // - Op-level CUDA errors are kept (the first one) and returned by the next Synchronize,
 //   Download, Alloc or ArgmaxRows, with the op's name, file and line.
 #include <cublasLt.h>
@@ -25,6 +28,8 @@
 #include "engine/backend.h"
 #include "engine/core/check.h"
 #include "engine/core/status_macros.h"
+#include "engine/cuda/device_context.h"
+#include "engine/cuda/graph_scopes.h"
 #include "engine/cuda/kernels.h"
 
 namespace vla {
@@ -38,18 +43,7 @@ absl::Status CudaStatus(cudaError_t e, const char* what, const char* file, int l
 }
 #define VLA_CUDA_STATUS(expr) CudaStatus((expr), #expr, __FILE__, __LINE__)
 
-// What every tensor of the backend holds on to: the stream its memory is freed on.
-struct DeviceContext {
-  int device = 0;
-  cudaStream_t stream = nullptr;
-  ~DeviceContext() {
-    if (stream != nullptr) {
-      cudaSetDevice(device);
-      cudaStreamSynchronize(stream);
-      cudaStreamDestroy(stream);
-    }
-  }
-};
+using cuda::DeviceContext;
 
 int AlignmentOf(const void* p) {
   const auto a = reinterpret_cast<uintptr_t>(p);
@@ -80,6 +74,7 @@ class CudaBackend final : public Backend {
   ~CudaBackend() override {
     cudaSetDevice(ctx_->device);
     cudaStreamSynchronize(ctx_->stream);
+    graphs_.reset();
     for (auto& [key, plan] : plans_) plan.Destroy();
     if (lt_ != nullptr) cublasLtDestroy(lt_);
     if (host_ring_ != nullptr) cudaFreeHost(host_ring_);
@@ -97,6 +92,19 @@ class CudaBackend final : public Backend {
     Enter();
     const size_t bytes = static_cast<size_t>(std::max<int64_t>(rows * cols, 1)) * 2;
     void* p = nullptr;
+    if (InScope()) {
+      std::shared_ptr<void> owner;
+      p = graphs_->Alloc(bytes, &owner);
+      if (graphs_->mode() != cuda::GraphScopes::Mode::kRecord) {
+        if (p == nullptr) {
+          return absl::FailedPreconditionError("graph scope diverged from its recorded layout");
+        }
+        if (graphs_->launching()) {
+          RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMemsetAsync(p, 0, bytes, ctx_->stream)));
+        }
+        return Tensor(std::move(owner), p, DType::kBF16, Device::kCuda, rows, cols, cols);
+      }
+    }
     cudaError_t e = cudaMallocAsync(&p, bytes, ctx_->stream);
     if (e != cudaSuccess) {
       cudaGetLastError();
@@ -106,10 +114,7 @@ class CudaBackend final : public Backend {
     }
     RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMemsetAsync(p, 0, bytes, ctx_->stream)));
     std::shared_ptr<DeviceContext> ctx = ctx_;
-    std::shared_ptr<void> owner(p, [ctx](void* q) {
-      cudaSetDevice(ctx->device);
-      cudaFreeAsync(q, ctx->stream);
-    });
+    std::shared_ptr<void> owner(p, [ctx](void* q) { ctx->FreeAsync(q); });
     return Tensor(std::move(owner), p, DType::kBF16, Device::kCuda, rows, cols, cols);
   }
 
@@ -119,6 +124,7 @@ class CudaBackend final : public Backend {
       return absl::InvalidArgumentError(absl::StrCat("tensor \"", src.name, "\" has ", src.numel(),
                                                      " elements, expected ", rows, "x", cols));
     }
+    RETURN_IF_ERROR(RefuseInScope("UploadWeight"));
     ASSIGN_OR_RETURN(Tensor t, Alloc(rows, cols));
     if (src.dtype == DType::kBF16) {
       RETURN_IF_ERROR(VLA_CUDA_STATUS(
@@ -136,6 +142,7 @@ class CudaBackend final : public Backend {
 
   absl::StatusOr<Tensor> RandomWeight(int64_t rows, int64_t cols, float center, float half_width,
                                       uint64_t seed) override {
+    RETURN_IF_ERROR(RefuseInScope("RandomWeight"));
     ASSIGN_OR_RETURN(Tensor t, Alloc(rows, cols));
     RETURN_IF_ERROR(VLA_CUDA_STATUS(
         cuda::RandomFill(t.data(), rows * cols, center, half_width, seed, ctx_->stream)));
@@ -146,6 +153,7 @@ class CudaBackend final : public Backend {
     if (static_cast<int64_t>(host.size()) != dst.numel()) {
       return absl::InvalidArgumentError("Upload: size mismatch");
     }
+    RETURN_IF_ERROR(RefuseInScope("Upload"));
     RETURN_IF_ERROR(deferred_);
     Enter();
     const size_t bytes = host.size() * 2;
@@ -172,6 +180,7 @@ class CudaBackend final : public Backend {
     if (static_cast<int64_t>(host.size()) != src.numel()) {
       return absl::InvalidArgumentError("Download: size mismatch");
     }
+    RETURN_IF_ERROR(RefuseInScope("Download"));
     RETURN_IF_ERROR(deferred_);
     Enter();
     if (host.empty()) return absl::OkStatus();
@@ -186,6 +195,7 @@ class CudaBackend final : public Backend {
   }
 
   absl::Status Synchronize() override {
+    RETURN_IF_ERROR(RefuseInScope("Synchronize"));
     Enter();
     if (deferred_.ok()) deferred_ = VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream));
     return deferred_;
@@ -204,6 +214,7 @@ class CudaBackend final : public Backend {
                  const Tensor& y) override {
     VLA_CHECK(x.rows() == y.rows() && x.cols() == y.cols() && w.numel() == x.cols());
     Enter();
+    if (!Launching()) return;
     Note(cuda::LayerNorm(x.data(), x.stride(), w.data(), b.empty() ? nullptr : b.data(), eps,
                          y.data(), y.stride(), x.rows(), x.cols(), ctx_->stream),
          "LayerNorm");
@@ -212,6 +223,7 @@ class CudaBackend final : public Backend {
   void RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& y) override {
     VLA_CHECK(x.rows() == y.rows() && x.cols() == y.cols() && w.numel() == x.cols());
     Enter();
+    if (!Launching()) return;
     Note(cuda::RmsNorm(x.data(), x.stride(), w.data(), eps, y.data(), y.stride(), x.rows(),
                        x.cols(), ctx_->stream),
          "RmsNorm");
@@ -219,6 +231,7 @@ class CudaBackend final : public Backend {
 
   void Gelu(const Tensor& x) override {
     Enter();
+    if (!Launching()) return;
     Note(cuda::Gelu(x.data(), x.stride(), x.rows(), x.cols(), ctx_->stream), "Gelu");
   }
 
@@ -226,6 +239,7 @@ class CudaBackend final : public Backend {
     VLA_CHECK(gate.rows() == up.rows() && gate.cols() == up.cols() && out.rows() == gate.rows() &&
               out.cols() == gate.cols());
     Enter();
+    if (!Launching()) return;
     Note(cuda::SiluMul(gate.data(), gate.stride(), up.data(), up.stride(), out.data(),
                        out.stride(), gate.rows(), gate.cols(), ctx_->stream),
          "SiluMul");
@@ -235,12 +249,14 @@ class CudaBackend final : public Backend {
     VLA_CHECK(x.cols() == y.cols() && (y.rows() == x.rows() || y.rows() == 1));
     Enter();
     const int64_t sy = (y.rows() == 1 && x.rows() != 1) ? 0 : y.stride();
+    if (!Launching()) return;
     Note(cuda::Add(x.data(), x.stride(), y.data(), sy, x.rows(), x.cols(), ctx_->stream), "Add");
   }
 
   void MulColumns(const Tensor& x, const Tensor& scale) override {
     VLA_CHECK(scale.numel() == x.cols());
     Enter();
+    if (!Launching()) return;
     Note(cuda::MulColumns(x.data(), x.stride(), scale.data(), x.rows(), x.cols(), ctx_->stream),
          "MulColumns");
   }
@@ -255,6 +271,7 @@ class CudaBackend final : public Backend {
     Enter();
     const int32_t* d = StageIndices(idx);
     if (d == nullptr && !idx.empty()) return;
+    if (!Launching()) return;
     Note(cuda::GatherRows(src.data(), src.stride(), d, out.data(), out.stride(),
                           static_cast<int64_t>(idx.size()), src.cols(), ctx_->stream),
          "GatherRows");
@@ -266,6 +283,7 @@ class CudaBackend final : public Backend {
     Enter();
     const int32_t* d = StageIndices(idx);
     if (d == nullptr && !idx.empty()) return;
+    if (!Launching()) return;
     Note(cuda::ScatterRows(src.data(), src.stride(), d, dst.data(), dst.stride(),
                            static_cast<int64_t>(idx.size()), src.cols(), ctx_->stream),
          "ScatterRows");
@@ -275,6 +293,7 @@ class CudaBackend final : public Backend {
     VLA_CHECK(src.rows() == dst.rows() && src.cols() == dst.cols());
     if (src.numel() == 0) return;
     Enter();
+    if (!Launching()) return;
     Note(cudaMemcpy2DAsync(dst.data(), dst.stride() * 2, src.data(), src.stride() * 2,
                            src.cols() * 2, src.rows(), cudaMemcpyDeviceToDevice, ctx_->stream),
          "Copy");
@@ -286,6 +305,7 @@ class CudaBackend final : public Backend {
     Enter();
     const int32_t* d = StageIndices(positions);
     if (d == nullptr && !positions.empty()) return;
+    if (!Launching()) return;
     Note(cuda::Rope(x.data(), x.stride(), d, x.rows(), x.cols(), head_dim, theta, ctx_->stream),
          "Rope");
   }
@@ -303,6 +323,7 @@ class CudaBackend final : public Backend {
     if (!FillAttentionArgs(q, q_pos, k, key_visible, s, &a)) return;
     a.v = v.data();
     a.sv = v.stride();
+    if (!Launching()) return;
     Note(cuda::Attention(a, out.data(), out.stride(), ctx_->stream), "Attention");
   }
 
@@ -316,35 +337,34 @@ class CudaBackend final : public Backend {
     VLA_CHECK(s.head_dim <= cuda::kMaxHeadDim);
     if (B == 0) return;
     Enter();
-    // Up to kMaxDecodeSlots sessions per launch, their slots passed by value.
-    for (int64_t first = 0; first < B; first += cuda::kMaxDecodeSlots) {
-      const int n = static_cast<int>(std::min<int64_t>(cuda::kMaxDecodeSlots, B - first));
-      cuda::DecodeSlots slots;
-      for (int j = 0; j < n; ++j) {
-        const DecodeSession& ds = sessions[first + j];
-        VLA_CHECK(ds.position >= 0 && ds.position < ds.k_cache.rows() &&
-                  ds.position < ds.v_cache.rows() && ds.k_cache.cols() == k_new.cols());
-        VLA_CHECK(ds.key_visible.empty() ||
-                  static_cast<int64_t>(ds.key_visible.size()) == ds.position + 1);
-        cuda::DecodeSlot& slot = slots.slot[j];
-        slot.k = ds.k_cache.data();
-        slot.v = ds.v_cache.data();
-        slot.sk = ds.k_cache.stride();
-        slot.sv = ds.v_cache.stride();
-        slot.position = ds.position;
-        if (!ds.key_visible.empty()) {
-          slot.key_visible =
-              static_cast<const uint8_t*>(Stage(ds.key_visible.data(), ds.key_visible.size()));
-          if (slot.key_visible == nullptr) return;
-        }
+    std::vector<cuda::DecodeSlot> slots(B);
+    for (int64_t j = 0; j < B; ++j) {
+      const DecodeSession& ds = sessions[j];
+      VLA_CHECK(ds.position >= 0 && ds.position < ds.k_cache.rows() &&
+                ds.position < ds.v_cache.rows() && ds.k_cache.cols() == k_new.cols());
+      VLA_CHECK(ds.key_visible.empty() ||
+                static_cast<int64_t>(ds.key_visible.size()) == ds.position + 1);
+      cuda::DecodeSlot& slot = slots[j];
+      slot.k = ds.k_cache.data();
+      slot.v = ds.v_cache.data();
+      slot.sk = ds.k_cache.stride();
+      slot.sv = ds.v_cache.stride();
+      slot.position = ds.position;
+      if (!ds.key_visible.empty()) {
+        slot.key_visible =
+            static_cast<const uint8_t*>(Stage(ds.key_visible.data(), ds.key_visible.size()));
+        if (slot.key_visible == nullptr) return;
       }
-      const Tensor qb = q.RowSlice(first, first + n), kb = k_new.RowSlice(first, first + n),
-                   vb = v_new.RowSlice(first, first + n), ob = out.RowSlice(first, first + n);
-      Note(cuda::DecodeAttention(qb.data(), qb.stride(), kb.data(), kb.stride(), vb.data(),
-                                 vb.stride(), slots, n, s.num_heads, s.num_kv_heads, s.head_dim,
-                                 s.scale, ob.data(), ob.stride(), ctx_->stream),
-           "DecodeAttention");
     }
+    const auto* d = static_cast<const cuda::DecodeSlot*>(
+        Stage(slots.data(), slots.size() * sizeof(cuda::DecodeSlot)));
+    if (d == nullptr) return;
+    if (!Launching()) return;
+    Note(cuda::DecodeAttention(q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(),
+                               v_new.stride(), d, static_cast<int>(B), s.num_heads,
+                               s.num_kv_heads, s.head_dim, s.scale, out.data(), out.stride(),
+                               ctx_->stream),
+         "DecodeAttention");
   }
 
   void AttentionProbs(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
@@ -356,12 +376,14 @@ class CudaBackend final : public Backend {
     Enter();
     cuda::AttentionArgs a;
     if (!FillAttentionArgs(q, q_pos, k, key_visible, s, &a)) return;
+    if (!Launching()) return;
     Note(cuda::AttentionProbs(a, probs.data(), probs.stride(), ctx_->stream), "AttentionProbs");
   }
 
   void HeadMean(const Tensor& probs, int num_heads, const Tensor& head_mean) override {
     VLA_CHECK(probs.rows() == head_mean.rows() * num_heads && probs.cols() == head_mean.cols());
     Enter();
+    if (!Launching()) return;
     Note(cuda::HeadMean(probs.data(), probs.stride(), num_heads, head_mean.data(),
                         head_mean.stride(), head_mean.rows(), head_mean.cols(), ctx_->stream),
          "HeadMean");
@@ -370,6 +392,7 @@ class CudaBackend final : public Backend {
   void RowEntropy(const Tensor& x, const Tensor& out) override {
     VLA_CHECK(out.rows() == 1 && out.cols() == x.rows());
     Enter();
+    if (!Launching()) return;
     Note(cuda::RowEntropy(x.data(), x.stride(), x.rows(), x.cols(), out.data(), ctx_->stream),
          "RowEntropy");
   }
@@ -380,6 +403,7 @@ class CudaBackend final : public Backend {
     VLA_CHECK(image.rows() == 3 * height && image.cols() == width);
     VLA_CHECK(patches.rows() == gh * gw && patches.cols() == 3 * patch * patch);
     Enter();
+    if (!Launching()) return;
     Note(cuda::Patchify(image.data(), image.stride(), height, width, patch, patches.data(),
                         patches.stride(), ctx_->stream),
          "Patchify");
@@ -387,6 +411,7 @@ class CudaBackend final : public Backend {
 
   absl::StatusOr<std::vector<int32_t>> ArgmaxRows(const Tensor& x, bool round_bf16) override {
     // Activations are bf16 already, so `round_bf16` changes nothing here.
+    RETURN_IF_ERROR(RefuseInScope("ArgmaxRows"));
     RETURN_IF_ERROR(deferred_);
     Enter();
     std::vector<int32_t> out(x.rows());
@@ -398,6 +423,21 @@ class CudaBackend final : public Backend {
                                                     cudaMemcpyDeviceToHost, ctx_->stream)));
     RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream)));
     return out;
+  }
+
+  bool BeginGraph(uint64_t key) override {
+    if (!deferred_.ok()) return false;
+    Enter();
+    return graphs_->Begin(key);
+  }
+  absl::Status EndGraph() override {
+    Enter();
+    absl::Status s = graphs_->End();
+    if (!s.ok() && !absl::IsAborted(s)) NoteStatus(s);
+    return s;
+  }
+  GraphStats graph_stats() const override {
+    return GraphStats{graphs_->captures(), graphs_->replays(), graphs_->aborts()};
   }
 
  private:
@@ -427,10 +467,21 @@ class CudaBackend final : public Backend {
     if (cublasLtCreate(&lt_) != CUBLAS_STATUS_SUCCESS) {
       return absl::InternalError("cublasLtCreate failed");
     }
+    graphs_ = std::make_unique<cuda::GraphScopes>(ctx_, options_.max_graphs);
     return absl::OkStatus();
   }
 
   void Enter() const { cudaSetDevice(ctx_->device); }
+
+  bool InScope() const { return graphs_->mode() != cuda::GraphScopes::Mode::kOff; }
+  // False while a captured scope replays: its ops only stage their host arrays.
+  bool Launching() const { return graphs_->launching(); }
+  // Read-backs and uploads cannot be part of a graph: inside a scope they fail and abort it.
+  absl::Status RefuseInScope(const char* op) {
+    if (!InScope()) return absl::OkStatus();
+    graphs_->Diverge();
+    return absl::FailedPreconditionError(absl::StrCat(op, " inside a graph scope"));
+  }
 
   // Keeps the first error of an asynchronous op for the next Synchronize.
   void Note(cudaError_t e, const char* op) {
@@ -463,6 +514,10 @@ class CudaBackend final : public Backend {
   // which first waits for them). Null on failure (recorded for Synchronize).
   const void* Stage(const void* host, size_t bytes) {
     if (bytes == 0) return nullptr;
+    if (InScope()) {
+      const void* g = graphs_->Stage(host, bytes);
+      if (graphs_->mode() != cuda::GraphScopes::Mode::kRecord) return g;  // null: diverged
+    }
     // The same array staged again since the ring last wrapped (the positions of every layer's
     // RoPE, the key masks of a decode pass) is already on the device: reuse it, no copy.
     for (const StagedArray& r : recent_) {
@@ -525,6 +580,7 @@ class CudaBackend final : public Backend {
     Enter();
     if (options_.skinny_gemv && x.rows() <= cuda::kMaxGemvRows &&
         cuda::GemvSupports(x.data(), x.stride(), w.data(), w.stride(), x.rows(), x.cols())) {
+      if (!Launching()) return;
       Note(cuda::Gemv(x.data(), x.stride(), w.data(), w.stride(),
                       bias.empty() ? nullptr : bias.data(), y.data(), y.stride(), x.rows(),
                       w.rows(), x.cols(), accumulate, ctx_->stream),
@@ -566,6 +622,7 @@ class CudaBackend final : public Backend {
       Note(cudaErrorNotSupported, "MatMul (no cuBLASLt algorithm for this shape)");
       return;
     }
+    if (!Launching()) return;
     if (has_bias) {
       const void* bp = bias.data();
       cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &bp, sizeof(bp));
@@ -647,6 +704,7 @@ class CudaBackend final : public Backend {
   StagedArray recent_[kRecent];
   int recent_next_ = 0;
   std::map<GemmKey, GemmPlan> plans_;
+  std::unique_ptr<cuda::GraphScopes> graphs_;
   absl::Status deferred_;
 };
 

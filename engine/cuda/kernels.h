@@ -79,16 +79,13 @@ struct DecodeSlot {
   int32_t position = 0;                  // the new row's position (= its row in the cache)
   const uint8_t* key_visible = nullptr;  // [position + 1] (device) or null
 };
-// Sessions per launch: the slots travel by value as a kernel parameter (no staging copy).
-inline constexpr int kMaxDecodeSlots = 64;
-struct DecodeSlots {
-  DecodeSlot slot[kMaxDecodeSlots];
-};
-// For each session b < num_sessions (<= kMaxDecodeSlots): writes k_new/v_new row b at row
-// slots.slot[b].position of its caches, then out row b = causal attention of q row b over cache
-// rows [0, position] (masked).
+// For each session b < num_sessions: writes k_new/v_new row b at row slots[b].position of its
+// caches, then out row b = causal attention of q row b over cache rows [0, position] (masked).
+// `slots` is a device array [num_sessions] (staged by the backend, so a captured graph reads
+// the current pass's slots). Rows of one session (a multi-token pass) are all written before any
+// is attended.
 cudaError_t DecodeAttention(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
-                            const void* v_new, int64_t sv_new, const DecodeSlots& slots,
+                            const void* v_new, int64_t sv_new, const DecodeSlot* slots,
                             int num_sessions, int num_heads, int num_kv_heads, int head_dim,
                             float scale, void* out, int64_t so, cudaStream_t stream);
 // probs [num_q * H, num_k] (stride sp): row i*H + h = the softmax of query i, head h; masked and

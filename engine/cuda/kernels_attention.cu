@@ -107,9 +107,9 @@ __global__ void __launch_bounds__(kWarps * 32) AttentionKernel(AttentionArgs a, 
 
 // Writes session b's new K/V row at its position (grid: sessions).
 __global__ void DecodeWriteKernel(const bf16* k_new, int64_t sk_new, const bf16* v_new,
-                                  int64_t sv_new, const __grid_constant__ DecodeSlots slots,
+                                  int64_t sv_new, const DecodeSlot* __restrict__ slots,
                                   int64_t cols) {
-  const DecodeSlot& s = slots.slot[blockIdx.x];
+  const DecodeSlot s = slots[blockIdx.x];
   const bf16* kn = k_new + blockIdx.x * sk_new;
   const bf16* vn = v_new + blockIdx.x * sv_new;
   bf16* kd = static_cast<bf16*>(s.k) + s.position * s.sk;
@@ -122,10 +122,10 @@ __global__ void DecodeWriteKernel(const bf16* k_new, int64_t sk_new, const bf16*
 
 // Query b, head h over keys [0, position_b] of session b's cache (grid: sessions x heads).
 __global__ void __launch_bounds__(kWarps * 32)
-    DecodeAttentionKernel(const bf16* q, int64_t sq, const __grid_constant__ DecodeSlots slots,
+    DecodeAttentionKernel(const bf16* q, int64_t sq, const DecodeSlot* __restrict__ slots,
                           int num_heads, int num_kv_heads, int hd, float scale, bf16* out,
                           int64_t so) {
-  const DecodeSlot& s = slots.slot[blockIdx.x];
+  const DecodeSlot s = slots[blockIdx.x];
   const int h = blockIdx.y;
   const int kvh = h / (num_heads / num_kv_heads);
   AttendRow(q + blockIdx.x * sq + h * hd, static_cast<const bf16*>(s.k) + kvh * hd, s.sk,
@@ -208,11 +208,11 @@ cudaError_t Attention(const AttentionArgs& a, void* out, int64_t so, cudaStream_
 }
 
 cudaError_t DecodeAttention(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
-                            const void* v_new, int64_t sv_new, const DecodeSlots& slots,
+                            const void* v_new, int64_t sv_new, const DecodeSlot* slots,
                             int num_sessions, int num_heads, int num_kv_heads, int head_dim,
                             float scale, void* out, int64_t so, cudaStream_t stream) {
   if (head_dim <= 0 || head_dim > kMaxHeadDim || num_kv_heads <= 0 ||
-      num_heads % num_kv_heads != 0 || num_sessions > kMaxDecodeSlots) {
+      num_heads % num_kv_heads != 0 || (num_sessions > 0 && slots == nullptr)) {
     return cudaErrorInvalidValue;
   }
   if (num_sessions > 0) {

@@ -744,10 +744,13 @@ struct OpenVlaModel::Impl {
 
   // One decode pass over every item's input tokens (one row each; an item with several tokens
   // is the multi-token verify pass, its rows causal among themselves through the cache).
+  // The pass runs as a graph scope (Backend::BeginGraph) keyed by its structure — rows per item
+  // and which rows see a key mask (and its length bucket) at which layer — so a CUDA backend
+  // replays one captured graph for every pass of that structure; the positions, tokens, caches
+  // and masks travel as host spans, which the contract lets change.
   absl::Status Decode(std::span<DecodeItem> items) {
     const auto& t = cfg.text;
-    const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
-    std::vector<int32_t> ids, pos, row_item;
+    DecodeInputs in;
     for (size_t i = 0; i < items.size(); ++i) {
       const auto& it = items[i];
       const int n = it.num_inputs();
@@ -759,14 +762,56 @@ struct OpenVlaModel::Impl {
         if (token < 0 || token >= t.vocab_size) {
           return absl::InvalidArgumentError(absl::StrCat("token id ", token, " outside the vocabulary"));
         }
-        ids.push_back(token);
-        pos.push_back(it.position + j);
-        row_item.push_back(static_cast<int32_t>(i));
+        in.ids.push_back(token);
+        in.pos.push_back(it.position + j);
+        in.row_item.push_back(static_cast<int32_t>(i));
       }
     }
-    const int64_t R = static_cast<int64_t>(ids.size());
+    // Per layer and item: the key mask over the item's last row's range (empty: all visible);
+    // row r sees its prefix [0, pos[r]].
+    in.visible.resize(t.num_hidden_layers);
+    uint64_t key = 1469598103934665603ull;  // FNV-1a over the pass's structure
+    auto mix = [&key](uint64_t v) { key = (key ^ v) * 1099511628211ull; };
+    mix(in.ids.size());
+    for (const auto& it : items) mix(static_cast<uint64_t>(it.num_inputs()));
+    for (int l = 0; l < t.num_hidden_layers; ++l) {
+      in.visible[l].resize(items.size());
+      for (size_t i = 0; i < items.size(); ++i) {
+        in.visible[l][i] = VisibleKeys(items[i].plan, l, items[i].position + items[i].num_inputs());
+      }
+      // Per row: whether it has a mask and its length's 64-byte bucket (the staging layout).
+      for (size_t r = 0; r < in.pos.size(); ++r) {
+        mix(in.visible[l][in.row_item[r]].empty() ? 0 : 1 + (in.pos[r] + 1 + 63) / 64);
+      }
+    }
+    if (!dump && be->BeginGraph(key)) {  // dumps read tensors back: no scope
+      absl::StatusOr<Tensor> logits = DecodeLayers(items, in);
+      const absl::Status end = be->EndGraph();
+      if (end.ok()) {
+        if (!logits.ok()) return logits.status();
+        return FinishDecode(items, *logits);
+      }
+      if (!absl::IsAborted(end)) return end;
+      // ABORTED: nothing of the scope ran; run the pass as plain ops.
+    }
+    ASSIGN_OR_RETURN(Tensor logits, DecodeLayers(items, in));
+    return FinishDecode(items, logits);
+  }
+
+  // The host side of one decode pass (Decode builds it, DecodeLayers reads it).
+  struct DecodeInputs {
+    std::vector<int32_t> ids, pos, row_item;                // per row
+    std::vector<std::vector<std::vector<uint8_t>>> visible;  // [layer][item] key mask
+  };
+
+  // The pass's ops: embedding, every layer (batched attention over each item's cache) and the
+  // logits of every row. No read-back (it may run inside a graph scope).
+  absl::StatusOr<Tensor> DecodeLayers(std::span<DecodeItem> items, const DecodeInputs& in) {
+    const auto& t = cfg.text;
+    const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
+    const int64_t R = static_cast<int64_t>(in.ids.size());
     ASSIGN_OR_RETURN(Tensor x, Alloc(R, d));
-    be->EmbedRows(embed, ids, x);
+    be->EmbedRows(embed, in.ids, x);
     const int64_t m = t.intermediate_size;
     ASSIGN_OR_RETURN(Tensor h, Alloc(R, d));
     ASSIGN_OR_RETURN(Tensor qkv, Alloc(R, d + 2 * kvd));
@@ -777,23 +822,18 @@ struct OpenVlaModel::Impl {
                  v = qkv.ColSlice(d + kvd, d + 2 * kvd);
     AttentionShape as{t.num_attention_heads, t.num_key_value_heads, t.head_dim(),
                       1.0f / std::sqrt(static_cast<float>(t.head_dim())), true};
-    // Per item: the key mask over its last row's range; row r sees its prefix [0, pos[r]].
-    std::vector<std::vector<uint8_t>> visible(items.size());
     std::vector<DecodeSession> sessions(R);
     for (int l = 0; l < t.num_hidden_layers; ++l) {
       const LlamaLayer& ly = layers[l];
       be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
       be->MatMul(h, ly.wqkv, Tensor(), qkv);
-      be->Rope(qkv.ColSlice(0, d + kvd), pos, t.head_dim(), t.rope_theta);  // Q and K heads
-      for (size_t i = 0; i < items.size(); ++i) {
-        visible[i] = VisibleKeys(items[i].plan, l, items[i].position + items[i].num_inputs());
-      }
+      be->Rope(qkv.ColSlice(0, d + kvd), in.pos, t.head_dim(), t.rope_theta);  // Q and K heads
       for (int64_t r = 0; r < R; ++r) {
-        const DecodeItem& it = items[row_item[r]];
-        const std::vector<uint8_t>& vis = visible[row_item[r]];
+        const DecodeItem& it = items[in.row_item[r]];
+        const std::vector<uint8_t>& vis = in.visible[l][in.row_item[r]];
         sessions[r] = DecodeSession{
-            it.kv->k(l), it.kv->v(l), pos[r],
-            vis.empty() ? std::span<const uint8_t>() : std::span<const uint8_t>(vis.data(), pos[r] + 1)};
+            it.kv->k(l), it.kv->v(l), in.pos[r],
+            vis.empty() ? std::span<const uint8_t>() : std::span<const uint8_t>(vis.data(), in.pos[r] + 1)};
       }
       be->DecodeAttention(q, k, v, sessions, as, attn);
       be->MatMulAdd(attn, ly.wo, x);
@@ -804,7 +844,12 @@ struct OpenVlaModel::Impl {
     }
     std::vector<int32_t> all(R);
     for (int64_t r = 0; r < R; ++r) all[r] = static_cast<int32_t>(r);
-    ASSIGN_OR_RETURN(Tensor logits, Logits(x, all));
+    return Logits(x, all);
+  }
+
+  // Reads the pass's results back: every row's argmax, and the logits items asked for.
+  absl::Status FinishDecode(std::span<DecodeItem> items, const Tensor& logits) {
+    const auto& t = cfg.text;
     ASSIGN_OR_RETURN(std::vector<int32_t> next, be->ArgmaxRows(logits, false));
     bool any_logits = false;
     for (const auto& it : items) any_logits |= it.want_logits;

@@ -94,6 +94,8 @@ ABSL_FLAG(std::vector<std::string>, decode, std::vector<std::string>({"greedy"})
           "decode modes to run: greedy, verify, verify_prefill, relaxed (comma list)");
 ABSL_FLAG(int, hold_sessions, 0,
           "after the runs, allocate this many sessions' KV caches at once and report how many fit");
+ABSL_FLAG(bool, cuda_graphs, true,
+          "capture the decode passes as CUDA graphs (false: every op launched; for comparison)");
 ABSL_FLAG(bool, tiny, false, "the tiny model's shapes instead of OpenVLA-7B (CPU smoke runs)");
 ABSL_FLAG(std::string, json, "", "write the results as JSON to this path");
 ABSL_FLAG(uint64_t, seed, 1, "seed of the random weights");
@@ -770,7 +772,9 @@ int Main(int argc, char** argv) {
       std::cerr << "vla-bench: --device=" << device << ": expected cuda:N\n";
       return 2;
     }
-    auto b = MakeCudaBackend(device_index);
+    CudaBackendOptions options;
+    if (!absl::GetFlag(FLAGS_cuda_graphs)) options.max_graphs = 0;
+    auto b = MakeCudaBackend(device_index, options);
     if (!b.ok()) {
       std::cerr << "vla-bench: " << b.status() << "\n";
       return 1;
@@ -838,6 +842,7 @@ int Main(int argc, char** argv) {
       {"command", command},
       {"device", device},
       {"backend", backend->name()},
+      {"cuda_graphs", device != "cpu" && absl::GetFlag(FLAGS_cuda_graphs)},
       {"card", card},
       {"model", absl::GetFlag(FLAGS_tiny) ? "tiny (engine/tools/lib/tiny_model.h), random weights"
                                           : "OpenVLA-7B shapes, random weights on the backend"},
@@ -956,6 +961,8 @@ int Main(int argc, char** argv) {
                  held.size(), want, pool->used_bytes() / 1e9);
   }
   out["runs"] = runs;
+  const Backend::GraphStats gs = backend->graph_stats();
+  out["graph_scopes"] = {{"captures", gs.captures}, {"replays", gs.replays}, {"aborts", gs.aborts}};
   {
     rusage ru{};
     getrusage(RUSAGE_SELF, &ru);

@@ -1,7 +1,9 @@
 // The embedded tiny model (VLA_DEFAULT_MODEL_DIR, written by the build) on the CUDA backend
 // against the CPU backend, and CUDA against itself where the CPU tests (tests/unit/
 // model_batch_test.cc) show an equality: an empty plan is a null plan, reuse of an identical
-// frame is a full recompute, a batch of 3 is three single calls.
+// frame is a full recompute, a batch of 3 is three single calls, and decode passes replayed from
+// captured CUDA graphs equal the same passes run op by op (bit for bit: the same kernels on the
+// same values).
 //
 // Tolerances (RelErr, op_test_util.h):
 // - CUDA vs CPU, kTolModel = 2e-2: every activation of the CUDA forward is bf16, so each of the
@@ -186,6 +188,7 @@ class ModelTest : public ::testing::Test {
     ASSERT_TRUE(pipes->error.empty()) << pipes->error;
     cpu_ = pipes->cpu.get();
     cuda_ = pipes->cuda.get();
+    cuda_eager_ = pipes->cuda_eager.get();
   }
 
   std::unique_ptr<Session> NewSession(Pipeline& p, const std::string& instruction) {
@@ -196,10 +199,12 @@ class ModelTest : public ::testing::Test {
 
   Pipeline& cpu() { return *cpu_; }
   Pipeline& cuda() { return *cuda_; }
+  // The CUDA backend with graph scopes off (CudaBackendOptions::max_graphs = 0).
+  Pipeline& cuda_eager() { return *cuda_eager_; }
 
  private:
   struct Pipelines {
-    std::unique_ptr<Pipeline> cpu, cuda;
+    std::unique_ptr<Pipeline> cpu, cuda, cuda_eager;
     std::string skip, error;
   };
   static Pipelines* CreatePipelines() {
@@ -220,23 +225,32 @@ class ModelTest : public ::testing::Test {
       }
       return p;
     }
+    absl::StatusOr<std::unique_ptr<Backend>> eager =
+        MakeCudaBackend(0, CudaBackendOptions{.max_graphs = 0});
+    if (!eager.ok()) {
+      p->error = "MakeCudaBackend(0, max_graphs = 0): " + eager.status().ToString();
+      return p;
+    }
     openvla::PipelineOptions o;
     o.model_dir = dir;
     o.kv_budget_bytes = 256LL << 20;
     auto c = Pipeline::Create(o, MakeCpuBackend());
     auto g = Pipeline::Create(o, std::move(*cuda));
-    if (!c.ok() || !g.ok()) {
+    auto e = Pipeline::Create(o, std::move(*eager));
+    if (!c.ok() || !g.ok() || !e.ok()) {
       p->error = absl::StrCat("Pipeline::Create: cpu ", c.status().ToString(), ", cuda ",
-                              g.status().ToString());
+                              g.status().ToString(), ", cuda (no graphs) ", e.status().ToString());
       return p;
     }
     p->cpu = std::move(*c);
     p->cuda = std::move(*g);
+    p->cuda_eager = std::move(*e);
     return p;
   }
 
   Pipeline* cpu_ = nullptr;
   Pipeline* cuda_ = nullptr;
+  Pipeline* cuda_eager_ = nullptr;
 };
 
 const char* const kPrompts[] = {"pick up the red cup", "open the top drawer slowly",
@@ -394,6 +408,104 @@ TEST_F(ModelTest, BatchOfThreeEqualsSinglesOnCuda) {
   // Guard: the items really differ, so a batch that mixed them up would fail above.
   EXPECT_GT(RelErr(want[0].prefill_logits, want[1].prefill_logits), kGuard);
   EXPECT_GT(RelErr(want[1].visual, want[2].visual), kGuard);
+}
+
+// Graph scopes: three steps of a batch (sessions of other prompt lengths, one dropping tokens so
+// its passes carry key masks) on the graph-capturing backend equal the same steps on a backend
+// without graphs, bit for bit; the passes were replayed from captured graphs, none aborted.
+TEST_F(ModelTest, DecodeGraphReplayEqualsEagerOnCuda) {
+  const ReusePlan drop = Plan(0, 127, /*stop=*/1, /*drop=*/1);
+  const Backend::GraphStats before = cuda().model().backend()->graph_stats();
+  std::unique_ptr<Session> g[3], e[3];
+  for (int i = 0; i < 3; ++i) {
+    g[i] = NewSession(cuda(), kPrompts[i]);
+    e[i] = NewSession(cuda_eager(), kPrompts[i]);
+    ASSERT_TRUE(g[i] && e[i]);
+  }
+  for (int step = 0; step < 3; ++step) {
+    const RgbImage im[3] = {RandomImage(700 + 3 * step), RandomImage(701 + 3 * step),
+                            RandomImage(702 + 3 * step)};
+    const Item gi[3] = {{g[0].get(), &im[0]}, {g[1].get(), &im[1], &drop}, {g[2].get(), &im[2]}};
+    const Item ei[3] = {{e[0].get(), &im[0]}, {e[1].get(), &im[1], &drop}, {e[2].get(), &im[2]}};
+    VLA_ASSERT_OK_AND_ASSIGN(std::vector<Trace> want, RunStep(cuda_eager(), ei, nullptr));
+    VLA_ASSERT_OK_AND_ASSIGN(std::vector<Trace> got, RunStep(cuda(), gi, nullptr));
+    for (int i = 0; i < 3; ++i) {
+      const std::string what = absl::StrCat("step ", step, " item ", i);
+      EXPECT_EQ(got[i].tokens, want[i].tokens) << what;
+      ASSERT_EQ(got[i].decode_logits.size(), want[i].decode_logits.size()) << what;
+      for (size_t k = 0; k < want[i].decode_logits.size(); ++k) {
+        EXPECT_EQ(got[i].decode_logits[k], want[i].decode_logits[k]) << what << " pass " << k;
+      }
+    }
+  }
+  const Backend::GraphStats after = cuda().model().backend()->graph_stats();
+  EXPECT_GE(after.captures - before.captures, 1);
+  EXPECT_GE(after.replays - before.replays, 10) << "18 passes of one structure: most replay";
+  EXPECT_EQ(after.aborts, before.aborts);
+  EXPECT_EQ(cuda_eager().model().backend()->graph_stats().captures, 0);
+}
+
+// A scope whose ops differ from its key's record (here: another tensor size) is ABORTED with
+// nothing run, and the same ops without a scope still give the right result; the key is then
+// recorded afresh, captured and replayed again. x += y goes through a temporary allocated inside
+// the scope, so a replay that used stale addresses or skipped the staging would be wrong.
+TEST_F(ModelTest, DivergedGraphScopeAbortsAndRecovers) {
+  Backend* b = cuda().model().backend();
+  const uint64_t key = 0x9e3779b97f4a7c15ull;
+  const Backend::GraphStats before = b->graph_stats();
+  VLA_ASSERT_OK_AND_ASSIGN(Tensor x64, b->Alloc(1, 64));
+  VLA_ASSERT_OK_AND_ASSIGN(Tensor y64, b->Alloc(1, 64));
+  VLA_ASSERT_OK_AND_ASSIGN(Tensor x96, b->Alloc(1, 96));
+  VLA_ASSERT_OK_AND_ASSIGN(Tensor y96, b->Alloc(1, 96));
+  // x = y (= value) through the scope; *aborted says whether the scope was aborted.
+  auto run = [&](const Tensor& x, const Tensor& y, float value,
+                 bool* aborted) -> absl::StatusOr<std::vector<float>> {
+    const int64_t cols = x.cols();
+    RETURN_IF_ERROR(b->Upload(std::vector<float>(cols, 0.f), x));
+    RETURN_IF_ERROR(b->Upload(std::vector<float>(cols, value), y));
+    const std::vector<int32_t> row = {0};
+    auto ops = [&]() -> absl::Status {
+      ASSIGN_OR_RETURN(Tensor tmp, b->Alloc(1, cols));
+      b->GatherRows(y, row, tmp);
+      b->Add(x, tmp);
+      return absl::OkStatus();
+    };
+    *aborted = false;
+    if (b->BeginGraph(key)) {
+      const absl::Status s = ops();
+      const absl::Status end = b->EndGraph();
+      if (absl::IsAborted(end)) {
+        *aborted = true;
+        RETURN_IF_ERROR(ops());
+      } else {
+        RETURN_IF_ERROR(end);
+        RETURN_IF_ERROR(s);
+      }
+    } else {
+      return absl::InternalError("BeginGraph opened no scope on the CUDA backend");
+    }
+    std::vector<float> out(cols);
+    RETURN_IF_ERROR(b->Download(x, out));
+    return out;
+  };
+  bool aborted = false;
+  for (int i = 0; i < 3; ++i) {  // record, capture, replay
+    VLA_ASSERT_OK_AND_ASSIGN(std::vector<float> out, run(x64, y64, 1.f + i, &aborted));
+    EXPECT_FALSE(aborted) << "call " << i;
+    EXPECT_EQ(out, std::vector<float>(64, 1.f + i)) << "call " << i;
+  }
+  VLA_ASSERT_OK_AND_ASSIGN(std::vector<float> diverged, run(x96, y96, 5.f, &aborted));
+  EXPECT_TRUE(aborted) << "a 96-column temporary where the capture had 64";
+  EXPECT_EQ(diverged, std::vector<float>(96, 5.f));
+  for (int i = 0; i < 3; ++i) {  // recorded afresh, captured, replayed
+    VLA_ASSERT_OK_AND_ASSIGN(std::vector<float> out, run(x96, y96, 6.f + i, &aborted));
+    EXPECT_FALSE(aborted) << "call " << i;
+    EXPECT_EQ(out, std::vector<float>(96, 6.f + i)) << "call " << i;
+  }
+  const Backend::GraphStats after = b->graph_stats();
+  EXPECT_EQ(after.captures - before.captures, 2);
+  EXPECT_EQ(after.replays - before.replays, 2);
+  EXPECT_EQ(after.aborts - before.aborts, 1);
 }
 
 }  // namespace
