@@ -42,7 +42,8 @@ MODE=${1:-all}
 say() { echo "prepare.sh: $*" >&2; }
 
 wait_for_other_builds() {
-  # Two cores: never build while another build of this checkout runs.
+  # Two cores: never build while another build of this checkout runs (NO_WAIT=1: build anyway).
+  [[ "${NO_WAIT:-0}" == 1 ]] && return 0
   while pgrep -f 'cmake --build' >/dev/null || pgrep -x ninja >/dev/null; do
     say "another build is running; waiting"
     sleep 20
