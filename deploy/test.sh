@@ -18,10 +18,8 @@ step "deploy/install-deps.sh"
 timeout 1200 deploy/install-deps.sh
 BUILD_DIR="${BUILD_DIR:-build}"
 JOBS="${JOBS:-$(nproc)}"
-step "configure $BUILD_DIR"
-timeout 600 cmake -S . -B "$BUILD_DIR" -DCMAKE_BUILD_TYPE=Release -DVLA_CUDA="${VLA_CUDA:-AUTO}"
-step "build $BUILD_DIR (-j $JOBS)"
-timeout 2400 cmake --build "$BUILD_DIR" -j "$JOBS"
+step "deploy/build.sh (the container image's build stage runs the same script)"
+BUILD_DIR="$BUILD_DIR" JOBS="$JOBS" deploy/build.sh
 step "ctest"
 (cd "$BUILD_DIR" && timeout 1800 ctest --output-on-failure -j "$JOBS" --timeout 900)
 
