@@ -1,6 +1,7 @@
-# vla_proto: the generated protobuf + gRPC code of proto/vla/v1/*.proto. Code includes
-# "vla/v1/policy.pb.h" and "vla/v1/policy.grpc.pb.h".
-set(VLA_PROTO_FILES vla/v1/policy.proto)
+# vla_proto: the generated protobuf + gRPC code of proto/vla/v1/*.proto and of the standard
+# grpc.health.v1 protocol (for vla-health-probe). Code includes "vla/v1/policy.pb.h",
+# "vla/v1/policy.grpc.pb.h" and "grpc/health/v1/health.grpc.pb.h".
+set(VLA_PROTO_FILES vla/v1/policy.proto grpc/health/v1/health.proto)
 set(VLA_PROTO_OUT ${CMAKE_CURRENT_BINARY_DIR})
 
 if(TARGET protobuf::protoc)
