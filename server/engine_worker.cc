@@ -457,7 +457,7 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
     if (metrics_) {
       for (const auto& [stage, ms] : d) metrics_->ObserveStage(stage, ms / 1000.0);
       metrics_->ObserveStep(std::string(selection::PolicyName(rec.config.policy)), reply.reused,
-                            reply.recomputed, reply.prefill_flops);
+                            reply.recomputed, reply.prefill_flops, reply.full_prefill_flops);
       metrics_->ObserveDecode(DecodeModeName(rec.config.decode_mode), reply.decode_passes,
                               reply.draft_accepted);
     }

@@ -53,6 +53,12 @@ Metrics::Metrics() : registry_(std::make_shared<prometheus::Registry>()) {
                               .Name("vla_prefill_flops_total")
                               .Help("LLM prefill FLOPs spent")
                               .Register(*registry_);
+  prefill_flops_full_total_ = &BuildCounter()
+                                   .Name("vla_prefill_flops_full_total")
+                                   .Help(
+                                       "LLM prefill FLOPs of recomputing the same steps in "
+                                       "full (minus vla_prefill_flops_total: FLOPs saved)")
+                                   .Register(*registry_);
   requests_total_ = &BuildCounter()
                          .Name("vla_requests_total")
                          .Help("RPCs by method and status code")
@@ -160,7 +166,7 @@ void Metrics::ObserveStage(const std::string& stage, double seconds) {
 }
 
 void Metrics::ObserveStep(const std::string& policy, int reused, int recomputed,
-                          double prefill_flops) {
+                          double prefill_flops, double full_prefill_flops) {
   reuse_ratio_
       ->Add({{"policy", policy}},
             Histogram::BucketBoundaries{0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0})
@@ -168,6 +174,7 @@ void Metrics::ObserveStep(const std::string& policy, int reused, int recomputed,
   reused_total_->Add({{"policy", policy}}).Increment(reused);
   recomputed_total_->Add({{"policy", policy}}).Increment(recomputed);
   prefill_flops_total_->Add({{"policy", policy}}).Increment(prefill_flops);
+  prefill_flops_full_total_->Add({{"policy", policy}}).Increment(full_prefill_flops);
 }
 
 void Metrics::ObserveDecode(const std::string& mode, int passes, int accepted) {

@@ -31,7 +31,10 @@ class Metrics {
   std::string bound_address() const { return bound_; }
 
   void ObserveStage(const std::string& stage, double seconds);
-  void ObserveStep(const std::string& policy, int reused, int recomputed, double prefill_flops);
+  // One step's reuse: tokens reused/recomputed, the LLM prefill FLOPs spent and those a full
+  // recompute of the step would have spent (their difference is the FLOPs saved).
+  void ObserveStep(const std::string& policy, int reused, int recomputed, double prefill_flops,
+                   double full_prefill_flops);
   // One step's action decoding: decode passes run and draft tokens accepted, by decode mode.
   void ObserveDecode(const std::string& mode, int passes, int accepted);
   void CountRequest(const std::string& rpc, const std::string& code);
@@ -56,6 +59,7 @@ class Metrics {
   prometheus::Family<prometheus::Counter>* reused_total_;
   prometheus::Family<prometheus::Counter>* recomputed_total_;
   prometheus::Family<prometheus::Counter>* prefill_flops_total_;
+  prometheus::Family<prometheus::Counter>* prefill_flops_full_total_;
   prometheus::Family<prometheus::Counter>* requests_total_;
   prometheus::Family<prometheus::Counter>* sessions_total_;
   prometheus::Gauge* sessions_active_;
