@@ -2,6 +2,7 @@
 # episode generator, JSON/table output, episode runner, overlay pictures, policy comparison).
 # Code includes "clients/...".
 add_library(vla_client_lib STATIC
+  channel_security.cc
   episode_runner.cc
   frame_source.cc
   output_format.cc
@@ -23,7 +24,7 @@ target_link_libraries(vla_client_lib PUBLIC
   absl::time
   Threads::Threads)
 
-add_executable(vla-client main.cc)
+add_executable(vla-client main.cc security_flags.cc)
 target_link_libraries(vla-client PRIVATE
   vla_client_lib
   absl::flags
@@ -31,7 +32,7 @@ target_link_libraries(vla-client PRIVATE
   absl::flags_usage)
 
 # vla-loadgen: concurrent closed-loop episodes with latency percentiles and an isolation check.
-add_executable(vla-loadgen loadgen_main.cc loadgen.cc)
+add_executable(vla-loadgen loadgen_main.cc loadgen.cc security_flags.cc)
 target_link_libraries(vla-loadgen PRIVATE
   vla_client_lib
   absl::flags

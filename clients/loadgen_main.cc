@@ -24,6 +24,7 @@
 #include "clients/frame_source.h"
 #include "clients/loadgen.h"
 #include "clients/policy_client.h"
+#include "clients/security_flags.h"
 #include "vla/v1/policy.pb.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "Server address HOST:PORT (loopback only).");
@@ -111,6 +112,9 @@ int main(int argc, char** argv) {
   ClientOptions client_options;
   client_options.rpc_timeout = absl::Seconds(std::min(timeout_s, deadline_s));
   client_options.connect_timeout = absl::Seconds(absl::GetFlag(FLAGS_connect_timeout_s));
+  absl::StatusOr<ClientSecurity> security = SecurityFromFlags();
+  if (!security.ok()) return Usage(std::string(security.status().message()));
+  client_options.security = std::move(*security);
   absl::StatusOr<std::unique_ptr<PolicyClient>> client =
       PolicyClient::Connect(server, client_options);
   if (!client.ok()) {

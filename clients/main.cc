@@ -32,6 +32,7 @@
 #include "clients/overlay.h"
 #include "clients/policy_client.h"
 #include "clients/policy_compare.h"
+#include "clients/security_flags.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "Server address, HOST:PORT.");
 ABSL_FLAG(double, timeout_s, 60.0, "Deadline of each RPC (and each stream message), seconds.");
@@ -90,6 +91,9 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> ConnectFromFlags() {
   ClientOptions o;
   o.rpc_timeout = absl::Seconds(absl::GetFlag(FLAGS_timeout_s));
   o.connect_timeout = absl::Seconds(absl::GetFlag(FLAGS_connect_timeout_s));
+  absl::StatusOr<ClientSecurity> security = SecurityFromFlags();
+  if (!security.ok()) return security.status();
+  o.security = std::move(*security);
   return PolicyClient::Connect(absl::GetFlag(FLAGS_server), o);
 }
 

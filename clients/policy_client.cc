@@ -227,14 +227,19 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Connect(const std::s
   grpc::ChannelArguments args;
   args.SetMaxReceiveMessageSize(options.max_receive_message_bytes);
   args.SetMaxSendMessageSize(-1);
-  std::shared_ptr<grpc::Channel> channel =
-      grpc::CreateCustomChannel(target, grpc::InsecureChannelCredentials(), args);
+  absl::StatusOr<std::shared_ptr<grpc::Channel>> channel =
+      CreateSecureChannel(target, options.security, args);
+  if (!channel.ok()) return channel.status();
   if (options.connect_timeout > absl::ZeroDuration() &&
-      !channel->WaitForConnected(DeadlineAfter(options.connect_timeout))) {
-    return absl::UnavailableError(absl::StrCat("cannot connect to server ", target, " within ",
-                                               absl::FormatDuration(options.connect_timeout)));
+      !(*channel)->WaitForConnected(DeadlineAfter(options.connect_timeout))) {
+    return absl::UnavailableError(absl::StrCat(
+        "cannot connect to server ", target, " within ",
+        absl::FormatDuration(options.connect_timeout),
+        options.security.uses_tls() ? " (TLS: is the server's certificate signed by the CA, "
+                                      "and does it accept this client's?)"
+                                    : ""));
   }
-  return std::unique_ptr<PolicyClient>(new PolicyClient(target, std::move(channel), options));
+  return std::unique_ptr<PolicyClient>(new PolicyClient(target, std::move(*channel), options));
 }
 
 void PolicyClient::SetDeadline(grpc::ClientContext* ctx) const {

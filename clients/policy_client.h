@@ -13,6 +13,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
 #include "absl/time/time.h"
+#include "clients/channel_security.h"
 #include "vla/v1/policy.grpc.pb.h"
 #include "vla/v1/policy.pb.h"
 
@@ -44,6 +45,9 @@ struct ClientOptions {
   absl::Duration connect_timeout = absl::Seconds(10);
   // Largest reply accepted, bytes.
   int max_receive_message_bytes = 64 << 20;
+  // TLS, client certificate and bearer token (clients/channel_security.h); default: plaintext,
+  // no token.
+  ClientSecurity security;
 };
 
 // One episode over a StreamEpisode stream. Not thread-safe; the calls must be made in the
@@ -81,7 +85,8 @@ class EpisodeStream {
 // Thread-safe (the stub is); each call builds its own ClientContext.
 class PolicyClient {
  public:
-  // Creates a channel to `target` (HOST:PORT, insecure). When options.connect_timeout > 0,
+  // Creates a channel to `target` (HOST:PORT; options.security: TLS and token, else plaintext;
+  // a bad security file is an error here). When options.connect_timeout > 0,
   // waits for the channel to connect and returns UNAVAILABLE naming the target otherwise.
   static absl::StatusOr<std::unique_ptr<PolicyClient>> Connect(
       const std::string& target, const ClientOptions& options = ClientOptions());

@@ -82,7 +82,8 @@ struct KeyDeleter {
 using X509Ptr = std::unique_ptr<X509, X509Deleter>;
 
 std::unique_ptr<BIO, BioDeleter> MemBio(const std::string& pem) {
-  return std::unique_ptr<BIO, BioDeleter>(BIO_new_mem_buf(pem.data(), static_cast<int>(pem.size())));
+  return std::unique_ptr<BIO, BioDeleter>(
+      BIO_new_mem_buf(pem.data(), static_cast<int>(pem.size())));
 }
 
 // Every certificate of a PEM bundle; INVALID_ARGUMENT when there is none.
@@ -128,8 +129,8 @@ absl::StatusOr<std::vector<AuthToken>> ParseAuthTokens(const std::string& text,
     }
     for (char c : identity) {
       if (!IsIdentityChar(c)) {
-        return error(absl::StrCat("identity \"", identity,
-                                  "\" may hold only letters, digits and . _ @ -"));
+        return error(
+            absl::StrCat("identity \"", identity, "\" may hold only letters, digits and . _ @ -"));
       }
     }
     if (token.size() < kMinTokenChars || token.size() > kMaxTokenChars) {
@@ -143,7 +144,8 @@ absl::StatusOr<std::vector<AuthToken>> ParseAuthTokens(const std::string& text,
       }
     }
     if (!seen.insert(std::string(token)).second) {
-      return error(absl::StrCat("the token of ", identity, " is already listed on an earlier line"));
+      return error(
+          absl::StrCat("the token of ", identity, " is already listed on an earlier line"));
     }
     tokens.push_back({std::string(identity), std::string(token)});
   }
@@ -241,9 +243,9 @@ absl::StatusOr<std::shared_ptr<grpc::ServerCredentials>> MakeServerCredentials(
           "--tls_key ", tls.key_file, ": no unencrypted PEM private key in it", OpenSslError()));
     }
     if (X509_check_private_key(chain->front().get(), key.get()) != 1) {
-      return absl::InvalidArgumentError(absl::StrCat("--tls_key ", tls.key_file,
-                                                     " does not match the certificate of --tls_cert ",
-                                                     tls.cert_file, OpenSslError()));
+      return absl::InvalidArgumentError(
+          absl::StrCat("--tls_key ", tls.key_file, " does not match the certificate of --tls_cert ",
+                       tls.cert_file, OpenSslError()));
     }
   }
   grpc::SslServerCredentialsOptions options(GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);

@@ -82,7 +82,6 @@ struct TlsFiles {
 // Insecure credentials for empty TlsFiles, else SSL credentials. Every file is read and checked
 // here (readable, PEM, the key matches the leaf certificate), so that a bad file is a startup
 // error naming the flag and the file, not a failed handshake later.
-absl::StatusOr<std::shared_ptr<grpc::ServerCredentials>> MakeServerCredentials(
-    const TlsFiles& tls);
+absl::StatusOr<std::shared_ptr<grpc::ServerCredentials>> MakeServerCredentials(const TlsFiles& tls);
 
 }  // namespace vla::server
