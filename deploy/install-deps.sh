@@ -16,6 +16,7 @@ PACKAGES=(
   libopenblas-dev
   zlib1g-dev libssl-dev libc-ares-dev libre2-dev
   curl
+  openssl  # tests/e2e/make_test_pki.sh: the throwaway PKI of the security tests
   prometheus  # promtool + a real Prometheus for tests/deploy (scrape, rules, config checks)
 )
 
