@@ -18,6 +18,7 @@ PACKAGES=(
   curl
   openssl  # tests/e2e/make_test_pki.sh: the throwaway PKI of the security tests
   prometheus  # promtool + a real Prometheus for tests/deploy (scrape, rules, config checks)
+  python3 python3-yaml  # tests/deploy/test_deploy.py
 )
 
 SUDO=""
