@@ -5,13 +5,14 @@ the repository.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
 import subprocess
 import tempfile
 import time
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import pytest
 
@@ -25,8 +26,10 @@ def _server_bin() -> pathlib.Path:
     return build / "bin" / "vla-server"
 
 
-@pytest.fixture(scope="session")
-def server_address() -> Iterator[str]:
+@contextlib.contextmanager
+def running_server(flags: Sequence[str] = ()) -> Iterator[str]:
+    """A vla-server with `flags` on a free local port, until the block ends; yields its
+    gRPC address."""
     binary = _server_bin()
     if not binary.is_file():
         pytest.fail(f"vla-server not found at {binary} (set VLA_BUILD_DIR or VLA_SERVER_BIN)")
@@ -35,7 +38,7 @@ def server_address() -> Iterator[str]:
         log = open(pathlib.Path(tmp) / "server.log", "w+")
         proc = subprocess.Popen(
             [str(binary), "--listen=127.0.0.1:0", "--metrics_listen=127.0.0.1:0",
-             f"--ready_file={ready}", "--device=cpu"],
+             f"--ready_file={ready}", "--device=cpu", *flags],
             stdout=log, stderr=subprocess.STDOUT)
         try:
             deadline = time.monotonic() + 120
@@ -54,6 +57,12 @@ def server_address() -> Iterator[str]:
                 proc.kill()
                 proc.wait()
             log.close()
+
+
+@pytest.fixture(scope="session")
+def server_address() -> Iterator[str]:
+    with running_server() as address:
+        yield address
 
 
 @pytest.fixture()

@@ -10,13 +10,14 @@ from .adapter import VlaPolicy
 from .client import Episode, EpisodeSummary, ModelInfo, PolicyClient, StepResult
 from .errors import (AlreadyExistsError, DeadlineExceededError, FailedPreconditionError,
                      InvalidArgumentError, NotFoundError, PolicyError, ResourceExhaustedError,
-                     UnavailableError)
+                     UnauthenticatedError, UnavailableError)
 from .images import to_proto
 
 __all__ = [
     "PolicyClient", "Episode", "StepResult", "EpisodeSummary", "ModelInfo", "VlaPolicy",
     "PolicyError", "InvalidArgumentError", "NotFoundError", "FailedPreconditionError",
     "AlreadyExistsError", "ResourceExhaustedError", "UnavailableError", "DeadlineExceededError",
+    "UnauthenticatedError",
     "to_proto",
 ]
 __version__ = "0.1.0"

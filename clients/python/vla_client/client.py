@@ -8,7 +8,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, TypeVar, Union
 import grpc
 import numpy as np
 
-from . import errors
+from . import errors, security
 from ._gen import policy_pb2 as pb
 from ._gen import policy_pb2_grpc as pb_grpc
 from .images import ImageLike, to_proto
@@ -93,6 +93,14 @@ class PolicyClient:
     reply was lost (UNAVAILABLE / DEADLINE_EXCEEDED) is resent with the same timestep;
     `encoding` ("raw", "jpeg", "png") how numpy images are sent. Failed calls raise
     vla_client.PolicyError subclasses carrying the gRPC code and the server's message.
+
+    Security (vla_client.security): `root_certificates` (the CA of the server's certificate),
+    `private_key` + `certificate_chain` (this client's certificate, for mutual TLS) are PEM
+    bytes or paths to PEM files; any of them, `server_name` (the name the server's certificate
+    must carry, if not the address's host) or `tls=True` (the system's roots) makes the
+    channel TLS. `token` is sent as "authorization: Bearer TOKEN" with every call. A server
+    that wants a token answers UnauthenticatedError without one; a refused TLS handshake
+    shows as UnavailableError.
     """
 
     def __init__(
@@ -105,6 +113,12 @@ class PolicyClient:
         max_message_bytes: int = 64 << 20,
         interceptors: Sequence[grpc.UnaryUnaryClientInterceptor] = (),
         channel: Optional[grpc.Channel] = None,
+        root_certificates: Optional[security.PemSource] = None,
+        private_key: Optional[security.PemSource] = None,
+        certificate_chain: Optional[security.PemSource] = None,
+        token: Optional[str] = None,
+        server_name: Optional[str] = None,
+        tls: bool = False,
     ) -> None:
         self.address = address
         self.timeout_s = timeout_s
@@ -112,11 +126,14 @@ class PolicyClient:
         self.retry_backoff_s = retry_backoff_s
         self.encoding = encoding
         if channel is None:
-            channel = grpc.insecure_channel(address, options=[
+            channel = security.make_channel(address, options=[
                 ("grpc.max_send_message_length", max_message_bytes),
                 ("grpc.max_receive_message_length", max_message_bytes),
-            ])
+            ], tls=tls, root_certificates=root_certificates, private_key=private_key,
+                certificate_chain=certificate_chain, server_name=server_name)
         self._own_channel = channel
+        if token is not None:
+            interceptors = (security.BearerToken(token), *interceptors)
         if interceptors:
             channel = grpc.intercept_channel(channel, *interceptors)
         self._channel = channel

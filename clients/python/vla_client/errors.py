@@ -44,6 +44,10 @@ class DeadlineExceededError(PolicyError):
     """DEADLINE_EXCEEDED: the call ran past its deadline."""
 
 
+class UnauthenticatedError(PolicyError):
+    """UNAUTHENTICATED: the server wants a bearer token and got none, or an unknown one."""
+
+
 _BY_CODE: Dict[grpc.StatusCode, Type[PolicyError]] = {
     grpc.StatusCode.INVALID_ARGUMENT: InvalidArgumentError,
     grpc.StatusCode.NOT_FOUND: NotFoundError,
@@ -52,6 +56,7 @@ _BY_CODE: Dict[grpc.StatusCode, Type[PolicyError]] = {
     grpc.StatusCode.RESOURCE_EXHAUSTED: ResourceExhaustedError,
     grpc.StatusCode.UNAVAILABLE: UnavailableError,
     grpc.StatusCode.DEADLINE_EXCEEDED: DeadlineExceededError,
+    grpc.StatusCode.UNAUTHENTICATED: UnauthenticatedError,
 }
 
 
