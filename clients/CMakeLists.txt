@@ -1,10 +1,14 @@
 # vla_client_lib: everything a client needs (gRPC stub wrapper, frame sources, synthetic
-# episode generator, JSON/table output, episode runner, overlay pictures, policy comparison).
+# episode generator, JSON/table output, episode runner, overlay pictures, policy comparison,
+# load generator, evaluation-farm manifest and runner).
 # Code includes "clients/...".
 add_library(vla_client_lib STATIC
   channel_security.cc
   episode_runner.cc
+  farm_manifest.cc
+  farm_runner.cc
   frame_source.cc
+  loadgen.cc
   output_format.cc
   overlay.cc
   policy_client.cc
@@ -24,7 +28,7 @@ target_link_libraries(vla_client_lib PUBLIC
   absl::time
   Threads::Threads)
 
-add_executable(vla-client main.cc security_flags.cc)
+add_executable(vla-client main.cc farm_command.cc security_flags.cc)
 target_link_libraries(vla-client PRIVATE
   vla_client_lib
   absl::flags
@@ -32,7 +36,7 @@ target_link_libraries(vla-client PRIVATE
   absl::flags_usage)
 
 # vla-loadgen: concurrent closed-loop episodes with latency percentiles and an isolation check.
-add_executable(vla-loadgen loadgen_main.cc loadgen.cc security_flags.cc)
+add_executable(vla-loadgen loadgen_main.cc security_flags.cc)
 target_link_libraries(vla-loadgen PRIVATE
   vla_client_lib
   absl::flags

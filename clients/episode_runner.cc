@@ -7,6 +7,7 @@
 
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"
+#include "absl/time/clock.h"
 
 namespace vla::clients {
 namespace {
@@ -80,8 +81,10 @@ absl::StatusOr<vla::v1::EndEpisodeResponse> RunEpisode(PolicyClient& client, Fra
     req.set_session_id(session_id);
     req.set_timestep(static_cast<uint32_t>(t));
     *req.mutable_image() = std::move(**frame);
+    const absl::Time sent = absl::Now();
     absl::StatusOr<vla::v1::StepResponse> reply =
         options.stream ? stream->Step(req) : client.Step(req);
+    const absl::Duration round_trip = absl::Now() - sent;
     if (!reply.ok()) {
       failure = WithContext(reply.status(),
                             absl::StrCat(options.stream ? "StreamEpisode " : "", "Step t=", t));
@@ -89,6 +92,12 @@ absl::StatusOr<vla::v1::EndEpisodeResponse> RunEpisode(PolicyClient& client, Fra
     }
     summary.Add(*reply);
     if (callbacks.on_step) callbacks.on_step(*reply);
+    if (callbacks.on_step_timed) {
+      if (absl::Status s = callbacks.on_step_timed(*reply, round_trip); !s.ok()) {
+        failure = WithContext(s, absl::StrCat("step t=", t));
+        break;
+      }
+    }
     if (callbacks.on_step_frame) {
       if (absl::Status s = callbacks.on_step_frame(req.image(), *reply); !s.ok()) {
         failure = WithContext(s, absl::StrCat("step t=", t));

@@ -34,6 +34,11 @@ struct EpisodeCallbacks {
   // empty. A non-OK status stops the episode with that error (the session is still ended).
   std::function<absl::Status(const vla::v1::Image& frame, const vla::v1::StepResponse&)>
       on_step_frame;
+  // Called after on_step (and before on_step_frame) with the client-measured round trip of
+  // that Step (request sent to reply received). May be empty. A non-OK status stops the
+  // episode like on_step_frame's.
+  std::function<absl::Status(const vla::v1::StepResponse&, absl::Duration round_trip)>
+      on_step_timed;
 };
 
 // Runs the episode. Returns the summary: EndEpisode's reply for unary episodes; for streams

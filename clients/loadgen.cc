@@ -141,11 +141,6 @@ std::string TokensString(const std::vector<int32_t>& tokens) {
   return absl::StrCat("[", absl::StrJoin(tokens, ","), "]");
 }
 
-nlohmann::json SummaryJson(const LatencySummary& s) {
-  return {{"count", s.count}, {"mean", s.mean}, {"p50", s.p50},
-          {"p90", s.p90},     {"p99", s.p99},   {"max", s.max}};
-}
-
 }  // namespace
 
 LatencySummary Summarize(std::vector<double>& samples) {
@@ -168,6 +163,11 @@ LatencySummary Summarize(std::vector<double>& samples) {
   s.p99 = rank(0.99);
   s.max = samples.back();
   return s;
+}
+
+nlohmann::json LatencySummaryToJson(const LatencySummary& s) {
+  return {{"count", s.count}, {"mean", s.mean}, {"p50", s.p50},
+          {"p90", s.p90},     {"p99", s.p99},   {"max", s.max}};
 }
 
 int64_t LoadgenResult::total_errors() const {
@@ -327,7 +327,7 @@ absl::StatusOr<LoadgenResult> RunLoadgen(PolicyClient& client, const LoadgenOpti
 
 nlohmann::json LoadgenResultToJson(const LoadgenResult& r) {
   nlohmann::json stages = nlohmann::json::object();
-  for (const auto& [stage, s] : r.stages) stages[stage] = SummaryJson(s);
+  for (const auto& [stage, s] : r.stages) stages[stage] = LatencySummaryToJson(s);
   nlohmann::json errors = nlohmann::json::object();
   for (const auto& [code, n] : r.errors_by_code) errors[code] = n;
   nlohmann::json j = {
@@ -341,7 +341,7 @@ nlohmann::json LoadgenResultToJson(const LoadgenResult& r) {
       {"actions_per_s", r.actions_per_s},
       {"mean_reuse_ratio", r.mean_reuse_ratio},
       {"mean_decode_passes", r.mean_decode_passes},
-      {"latency_ms", {{"end_to_end", SummaryJson(r.end_to_end)}, {"stages", stages}}},
+      {"latency_ms", {{"end_to_end", LatencySummaryToJson(r.end_to_end)}, {"stages", stages}}},
       {"errors", {{"total", r.total_errors()}, {"by_code", errors}, {"samples", r.error_samples}}},
       {"mode", r.target_rate > 0 ? "open_loop" : "closed_loop"},
       {"target_rate", r.target_rate},

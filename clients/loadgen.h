@@ -52,6 +52,8 @@ struct LatencySummary {
 };
 // Nearest-rank percentiles of `samples` (sorted in place).
 LatencySummary Summarize(std::vector<double>& samples);
+// {"count", "mean", "p50", "p90", "p99", "max"}.
+nlohmann::json LatencySummaryToJson(const LatencySummary& s);
 
 struct LoadgenResult {
   int sessions = 0;

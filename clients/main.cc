@@ -7,6 +7,8 @@
 //              [--overlay_dir=DIR]
 //   vla-client compare --frames=DIR|VIDEO|synthetic[:SEED] --instruction=TEXT --steps=N
 //              [--policies=none,infoentropy,...] [--unnorm_key=K] [--json]
+//   vla-client farm --manifest=FILE --out_dir=DIR [--concurrency=N] [--max_steps=N]
+//              [--max_episodes=N] [--rerun_failed=false]   (clients/farm_runner.h; resumable)
 //
 // Exit status: 0 on success, 1 when an RPC or a frame source fails (the gRPC code and message
 // are printed on stderr), 2 on a usage error. With --json, stdout holds only JSON lines.
@@ -27,6 +29,7 @@
 #include "absl/strings/str_split.h"
 #include "absl/time/time.h"
 #include "clients/episode_runner.h"
+#include "clients/farm_command.h"
 #include "clients/frame_source.h"
 #include "clients/output_format.h"
 #include "clients/overlay.h"
@@ -82,7 +85,7 @@ int Fail(const absl::Status& s) {
 
 int Usage(const std::string& why) {
   std::cerr << "vla-client: " << why << "\n"
-            << "usage: vla-client [--server=HOST:PORT] info|predict|episode [flags]; "
+            << "usage: vla-client [--server=HOST:PORT] info|predict|episode|compare|farm [flags]; "
                "see --help\n";
   return kExitUsage;
 }
@@ -255,12 +258,14 @@ int Main(int argc, char** argv) {
   absl::SetProgramUsageMessage(
       "vla-client [--server=HOST:PORT] info | predict --image=F --instruction=S | episode "
       "--frames=DIR|VIDEO|synthetic --instruction=S --steps=N [--policy=P] [--json] "
-      "[--stream] [--overlay_dir=DIR] | compare --frames=... --steps=N [--policies=a,b,...]");
+      "[--stream] [--overlay_dir=DIR] | compare --frames=... --steps=N [--policies=a,b,...] | "
+      "farm --manifest=F --out_dir=D [--concurrency=N] [--max_steps=N] [--max_episodes=N]");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) {
-    return Usage("expected exactly one subcommand: info, predict, episode, compare");
+    return Usage("expected exactly one subcommand: info, predict, episode, compare, farm");
   }
   const std::string command = args[1];
+  if (command == "farm") return RunFarmCommand(ConnectFromFlags);
   if (command != "info" && command != "predict" && command != "episode" && command != "compare") {
     return Usage(absl::StrCat("unknown subcommand \"", command, "\""));
   }

@@ -7,6 +7,7 @@
 #include <signal.h>
 
 #include <chrono>
+#include <cstdlib>
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <optional>
@@ -20,6 +21,13 @@
 namespace vla::testing {
 
 inline std::string ServerBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-server"; }
+inline std::string ClientBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-client"; }
+
+// The static-camera video: VLA_VTEST_AVI, else opencv-doc's copy (deploy/install-deps.sh).
+inline std::string VtestPath() {
+  if (const char* p = std::getenv("VLA_VTEST_AVI"); p != nullptr && *p) return p;
+  return "/usr/share/doc/opencv-doc/examples/data/vtest.avi";
+}
 
 class TestServer {
  public:
