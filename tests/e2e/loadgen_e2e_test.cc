@@ -109,6 +109,38 @@ TEST_F(LoadgenE2eTest, ConcurrentSessionsMatchSoloRunsAndReportJson) {
   EXPECT_TRUE(absl::StrContains(r.out, "isolation: 24 steps compared, 0 mismatches")) << r.out;
 }
 
+// The CI bar: 64 concurrent sessions (the server batching their Steps, --max_batch=8),
+// each rerun alone afterwards, every token equal. 2 steps per session: step 1 is the first that
+// reuses the session's cached K/V, where a batch mixing sessions' state would show. ~45 s on an
+// idle 2-core machine (BENCHMARKS.md, "Load generator"); bounded by --deadline_s and the
+// process limit.
+TEST_F(LoadgenE2eTest, SixtyFourSessionsMatchTheirSoloRuns) {
+  const std::string json_path = tmp_ + "/loadgen64.json";
+  const std::vector<std::string> args = {
+      LoadgenBinary(), "--server=" + grpc_address_, "--deadline_s=240", "--sessions=64",
+      "--steps=2",     "--check_isolation",         "--progress=false", "--json=" + json_path};
+  const ProcessResult r = RunProcess(args, tmp_, std::chrono::seconds(300));
+  ASSERT_TRUE(r.ExitedWith(0)) << r.Describe();
+  const nlohmann::json j = nlohmann::json::parse(
+      vla::testing::ReadWholeFile(json_path).value_or(""), nullptr, /*allow_exceptions=*/false);
+  ASSERT_TRUE(j.is_object()) << r.Describe();
+  EXPECT_EQ(j.at("sessions_ok"), 64) << j.dump(2);
+  EXPECT_EQ(j.at("steps_ok"), 128);
+  EXPECT_EQ(j.at("errors").at("total"), 0) << j.dump(2);
+  EXPECT_EQ(j.at("deadline_hit"), false);
+  EXPECT_EQ(j.at("isolation").at("compared_steps"), 128);
+  EXPECT_TRUE(j.at("isolation").at("mismatches").empty()) << j.dump(2);
+  // The sessions really overlapped: a Step waited in the server's queue longer than a prefill
+  // takes (alone, the queue wait is ~1 ms).
+  const nlohmann::json& stages = j.at("latency_ms").at("stages");
+  EXPECT_GT(stages.at("queue").at("p50").get<double>(),
+            stages.at("prefill").at("p50").get<double>())
+      << j.dump(2);
+  std::cerr << "64 sessions x 2 steps + isolation reruns: concurrent phase "
+            << j.at("wall_s").get<double>() << " s, " << j.at("steps_per_s").get<double>()
+            << " steps/s\n";
+}
+
 TEST_F(LoadgenE2eTest, RefusesNonLoopbackServer) {
   const ProcessResult r =
       RunProcess({LoadgenBinary(), "--server=10.1.2.3:50051", "--sessions=1", "--steps=1"}, tmp_,
