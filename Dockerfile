@@ -51,7 +51,8 @@ RUN apt-get update \
       env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
  && rm -rf /var/lib/apt/lists/* \
  && if ldd /opt/vla/bin/* | grep 'not found'; then exit 1; fi \
- && useradd --system --uid 10001 --user-group --home-dir /nonexistent --shell /usr/sbin/nologin vla
+ && groupadd --system --gid 10001 vla \
+ && useradd --system --uid 10001 --gid vla --home-dir /nonexistent --shell /usr/sbin/nologin vla
 ENV PATH=/opt/vla/bin:$PATH \
     NVIDIA_VISIBLE_DEVICES=all \
     NVIDIA_DRIVER_CAPABILITIES=compute,utility
@@ -60,6 +61,8 @@ VOLUME ["/models"]
 USER vla:vla
 EXPOSE 50051 9464
 # grpc.health.v1 on the gRPC port; a 7B checkpoint takes a while to load before the port opens.
+# With --tls_cert on the server, override it with the probe's --tls_ca (mutual TLS: also
+# --tls_cert/--tls_key); health checks need no bearer token.
 HEALTHCHECK --interval=15s --timeout=5s --start-period=300s --retries=3 \
   CMD ["/opt/vla/bin/vla-health-probe", "--server=127.0.0.1:50051", "--timeout_s=4"]
 # Flags after the image name are appended, and the last of a repeated flag wins: --model=DIR

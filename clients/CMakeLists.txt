@@ -44,7 +44,7 @@ target_link_libraries(vla-loadgen PRIVATE
   absl::flags_usage)
 
 # vla-health-probe: one grpc.health.v1 Check (the container's HEALTHCHECK); exit 0 = SERVING.
-add_executable(vla-health-probe health_probe.cc)
+add_executable(vla-health-probe health_probe.cc security_flags.cc)
 target_link_libraries(vla-health-probe PRIVATE
   vla_client_lib
   absl::flags

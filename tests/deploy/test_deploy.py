@@ -344,8 +344,11 @@ class StaticConfigTest(unittest.TestCase):
         self.assertEqual(used, set(cm["data"]))
         self.assertEqual(c["envFrom"][0]["configMapRef"]["name"], cm["metadata"]["name"])
         self.assertEqual(cm["data"]["VLA_MODEL"], flag_value(ENTRYPOINT, "model"))
-        uid = re.search(r"useradd [^&]*--uid (\d+)", " ".join(instruction("runtime", "RUN")))
+        runtime_runs = " ".join(instruction("runtime", "RUN"))
+        uid = re.search(r"useradd [^&]*--uid (\d+)", runtime_runs)
+        gid = re.search(r"groupadd [^&]*--gid (\d+)", runtime_runs)
         self.assertEqual(pod["spec"]["securityContext"]["runAsUser"], int(uid.group(1)))
+        self.assertEqual(pod["spec"]["securityContext"]["runAsGroup"], int(gid.group(1)))
         kubectl = shutil.which("kubectl")
         if kubectl:  # not installed by deploy/install-deps.sh: rendered when present
             for overlay in ("base", "checkpoint"):
@@ -356,6 +359,30 @@ class StaticConfigTest(unittest.TestCase):
                     spec = rendered["Deployment"]["spec"]["template"]["spec"]
                     self.assertEqual(spec["containers"][0]["volumeMounts"][0]["mountPath"], "/models")
                     self.assertTrue(rendered["ConfigMap"]["data"]["VLA_MODEL"].startswith("/models/"))
+
+
+def start_server(argv, tmp, name):
+    """Spawns a vla-server (logs and ready file under tmp); returns (process, ready addresses)."""
+    ready, log = os.path.join(tmp, name + ".ready.json"), os.path.join(tmp, name + ".log")
+    with open(log, "w") as f:
+        proc = subprocess.Popen(argv + [f"--ready_file={ready}"], stdout=f, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60
+    while not os.path.exists(ready):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            stop(proc)
+            raise AssertionError(f"vla-server exited or was not ready in 60 s:\n{read(log)}")
+        time.sleep(0.05)
+    return proc, json.loads(read(ready))
+
+
+def stop(proc):
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
 
 
 class LiveMonitoringTest(unittest.TestCase):
@@ -380,17 +407,10 @@ class LiveMonitoringTest(unittest.TestCase):
         r = run([os.path.join(DEPLOY, "docker", "stage.sh"), BUILD, cls.root], timeout=120, env=env)
         assert r.returncode == 0, f"stage.sh failed:\n{r.stdout}{r.stderr}"
 
-        ready = os.path.join(cls.tmp, "ready.json")
-        cls.server_log = os.path.join(cls.tmp, "server.log")
-        argv = cls.staged(ENTRYPOINT) + ["--listen=127.0.0.1:0", "--metrics_listen=127.0.0.1:0",
-                                         "--device=cpu", f"--ready_file={ready}"]
-        cls.server = cls._spawn(argv, cls.server_log)
-        deadline = time.monotonic() + 60
-        while not os.path.exists(ready):
-            assert cls.server.poll() is None, "vla-server exited:\n" + read(cls.server_log)
-            assert time.monotonic() < deadline, "vla-server not ready in 60 s:\n" + read(cls.server_log)
-            time.sleep(0.05)
-        addrs = json.loads(read(ready))
+        cls.server, addrs = start_server(
+            cls.staged(ENTRYPOINT) + ["--listen=127.0.0.1:0", "--metrics_listen=127.0.0.1:0",
+                                      "--device=cpu"], cls.tmp, "server")
+        cls.procs.append(cls.server)
         cls.grpc, cls.metrics = addrs["grpc"], addrs["metrics"]
 
         # Warm-up traffic before the first scrape, so that every series the dashboard shows
@@ -429,13 +449,7 @@ class LiveMonitoringTest(unittest.TestCase):
     @classmethod
     def tearDownClass(cls):
         for p in cls.procs:
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(timeout=10)
+            stop(p)
         shutil.rmtree(cls.tmp, ignore_errors=True)
 
     @classmethod
@@ -602,6 +616,38 @@ class LiveMonitoringTest(unittest.TestCase):
             self.assertTrue(res, f"{title}: {q} returned nothing")
             for s in res:
                 self.assertTrue(math.isfinite(float(s["value"][1])), f"{title}: {q} -> {s}")
+
+
+class TlsHealthProbeTest(unittest.TestCase):
+    """The image's HEALTHCHECK probe against a mutual-TLS + bearer-token server: health needs
+    no token, but the probe must speak the port's TLS (vla-client's --tls_* flags)."""
+
+    def test_probe_speaks_tls_and_needs_no_token(self):
+        probe = os.path.join(BUILD, "bin", "vla-health-probe")
+        with tempfile.TemporaryDirectory(prefix="vla-deploy-tls-") as tmp:
+            pki = os.path.join(tmp, "pki")
+            r = run([os.path.join(SRC, "tests", "e2e", "make_test_pki.sh"), pki], timeout=60)
+            self.assertEqual(r.returncode, 0, r.stderr)
+            tokens = os.path.join(tmp, "tokens.txt")
+            with open(tokens, "w") as f:
+                f.write("robot-a 0123456789abcdef0123\n")
+            server, addrs = start_server(
+                [os.path.join(BUILD, "bin", "vla-server"), "--listen=127.0.0.1:0",
+                 "--metrics_listen=", "--device=cpu",
+                 f"--tls_cert={pki}/server.pem", f"--tls_key={pki}/server.key",
+                 f"--tls_client_ca={pki}/ca.pem", f"--auth_tokens_file={tokens}"], tmp, "tls")
+            try:
+                target = "--server=localhost:" + addrs["grpc"].rsplit(":", 1)[1]
+                mtls = [f"--tls_ca={pki}/ca.pem", f"--tls_cert={pki}/client-a.pem",
+                        f"--tls_key={pki}/client-a.key"]
+                ok = run([probe, target, *mtls], timeout=30)
+                self.assertEqual((ok.returncode, ok.stdout.strip()), (0, "SERVING"), ok.stderr)
+                plain = run([probe, target, "--timeout_s=2"], timeout=30)
+                self.assertEqual(plain.returncode, 1, "a plaintext probe of a TLS port")
+                no_cert = run([probe, target, f"--tls_ca={pki}/ca.pem", "--timeout_s=2"], timeout=30)
+                self.assertEqual(no_cert.returncode, 1, "mutual TLS without a client certificate")
+            finally:
+                stop(server)
 
 
 if __name__ == "__main__":
