@@ -1,5 +1,6 @@
 #include "clients/farm_command.h"
 
+#include <atomic>
 #include <csignal>
 #include <iostream>
 #include <string>
