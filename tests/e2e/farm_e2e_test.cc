@@ -75,15 +75,7 @@ class FarmE2eTest : public ::testing::Test {
     ASSERT_NO_FATAL_FAILURE(WriteManifest());
   }
 
-  void TearDown() override {
-    if (server_ != nullptr) server_->StopAndExpectCleanExit();
-    if (HasFailure() && server_ != nullptr) std::cerr << server_->Log() << "\n";
-    server_.reset();
-    if (!tmp_.empty() && !HasFailure()) {
-      std::error_code ec;
-      fs::remove_all(tmp_, ec);
-    }
-  }
+  void TearDown() override { vla::testing::StopServerAndCleanUp(server_, tmp_); }
 
   // The manifest, and its frame directory (3 PNGs) next to it, named relative to it.
   void WriteManifest() {

@@ -45,15 +45,7 @@ class LoadgenE2eTest : public ::testing::Test {
     grpc_address_ = server_->grpc_address();
   }
 
-  void TearDown() override {
-    if (server_ != nullptr) server_->StopAndExpectCleanExit();
-    if (HasFailure() && server_ != nullptr) std::cerr << server_->Log() << "\n";
-    server_.reset();
-    if (!tmp_.empty() && !HasFailure()) {
-      std::error_code ec;
-      std::filesystem::remove_all(tmp_, ec);
-    }
-  }
+  void TearDown() override { vla::testing::StopServerAndCleanUp(server_, tmp_); }
 
   ProcessResult RunLoadgen(std::vector<std::string> args) {
     args.insert(args.begin(), {LoadgenBinary(), "--server=" + grpc_address_, "--deadline_s=100"});

@@ -8,6 +8,8 @@
 
 #include <chrono>
 #include <cstdlib>
+#include <filesystem>
+#include <iostream>
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <optional>
@@ -98,6 +100,13 @@ class TestServer {
     }
   }
 
+  // SIGKILL, as a crash would; then reaps it.
+  void Kill() {
+    if (process_ == nullptr) return;
+    process_->Signal(SIGKILL);
+    (void)process_->WaitFor(std::chrono::seconds(10));
+  }
+
   bool Alive() { return process_ != nullptr && process_->Alive(); }
   const std::string& grpc_address() const { return grpc_address_; }
   const std::string& metrics_address() const { return metrics_address_; }
@@ -112,5 +121,18 @@ class TestServer {
   std::unique_ptr<ChildProcess> process_;
   std::string grpc_address_, metrics_address_;
 };
+
+// The usual end of a test with one server and a temp dir: stops the server (a failure unless it
+// exits 0 on SIGTERM), prints its logs if the test failed, and removes `tmp` if it passed.
+inline void StopServerAndCleanUp(std::unique_ptr<TestServer>& server, const std::string& tmp) {
+  if (server != nullptr) server->StopAndExpectCleanExit();
+  const bool failed = ::testing::Test::HasFailure();
+  if (failed && server != nullptr) std::cerr << server->Log() << "\n";
+  server.reset();
+  if (!tmp.empty() && !failed) {
+    std::error_code ec;
+    std::filesystem::remove_all(tmp, ec);
+  }
+}
 
 }  // namespace vla::testing

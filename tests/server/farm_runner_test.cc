@@ -18,6 +18,7 @@
 #include "clients/farm_manifest.h"
 #include "clients/output_format.h"
 #include "clients/policy_client.h"
+#include "tests/unit/scoped_temp_dir.h"
 #include "vla/v1/policy.pb.h"
 
 namespace vla::clients {
@@ -27,20 +28,14 @@ using nlohmann::json;
 using ::testing::HasSubstr;
 namespace fs = std::filesystem;
 
+// A fresh temporary directory, removed with its contents at the end of the test.
 class TempDir {
  public:
-  TempDir() {
-    std::string templ = ::testing::TempDir() + "/vla_farm_XXXXXX";
-    path_ = mkdtemp(templ.data());
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path_, ec);
-  }
-  const std::string& path() const { return path_; }
+  TempDir() : dir_("farm") {}
+  std::string path() const { return dir_.path().string(); }
 
  private:
-  std::string path_;
+  vla::testing::ScopedTempDir dir_;
 };
 
 void WriteFile(const std::string& path, const std::string& text) {
