@@ -185,7 +185,8 @@ absl::StatusOr<LoadgenResult> RunLoadgen(PolicyClient& client, const LoadgenOpti
   if (options.sessions <= 0) return absl::InvalidArgumentError("--sessions must be > 0");
   if (options.steps <= 0) return absl::InvalidArgumentError("--steps must be > 0");
   if (!options.start.session_id().empty()) {
-    return absl::InvalidArgumentError("session_id must be empty (the server picks each one)");
+    return absl::InvalidArgumentError(
+        "session_id must be empty (the client picks a fresh id for each session)");
   }
   // Frames are loaded and encoded before the clock starts. Directory and video frames are the
   // same for every session, so they are loaded once.

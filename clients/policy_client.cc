@@ -3,6 +3,7 @@
 #include <chrono>
 #include <cstdint>
 #include <memory>
+#include <random>
 #include <string>
 #include <utility>
 #include <vector>
@@ -41,7 +42,34 @@ std::chrono::system_clock::time_point DeadlineAfter(absl::Duration d) {
   return std::chrono::system_clock::now() + absl::ToChronoMilliseconds(d);
 }
 
+// The session id the StartEpisode call is sent with: the request's, or a fresh one.
+vla::v1::StartEpisodeRequest WithSessionId(const vla::v1::StartEpisodeRequest& req) {
+  vla::v1::StartEpisodeRequest out = req;
+  if (out.session_id().empty()) out.set_session_id(NewSessionId());
+  return out;
+}
+
+// Attaches the session id as routing metadata. An empty id, or one that is no valid header
+// value (the server rejects such an id anyway), is left out rather than failing the call here.
+void AddSessionMetadata(grpc::ClientContext* ctx, const std::string& session_id) {
+  if (session_id.empty()) return;
+  for (char c : session_id) {
+    if (c < 0x20 || c > 0x7e) return;
+  }
+  ctx->AddMetadata(kSessionIdMetadataKey, session_id);
+}
+
 }  // namespace
+
+std::string NewSessionId() {
+  std::random_device rd;  // The OS's entropy source (getrandom) on Linux.
+  std::string id;
+  id.reserve(32);
+  for (int word = 0; word < 4; ++word) {
+    absl::StrAppend(&id, absl::Hex(static_cast<uint32_t>(rd()), absl::kZeroPad8));
+  }
+  return id;
+}
 
 absl::Status FromGrpcStatus(const grpc::Status& status) {
   if (status.ok()) return absl::OkStatus();
@@ -144,13 +172,11 @@ absl::StatusOr<vla::v1::ReuseParams> ParseReuseParams(absl::string_view text) {
 // ---------------------------------------------------------------------------------------------
 // EpisodeStream
 
-EpisodeStream::EpisodeStream(vla::v1::PolicyService::Stub* stub, absl::Duration timeout) {
-  context_.set_deadline(DeadlineAfter(timeout));
-  stream_ = stub->StreamEpisode(&context_);
-}
+EpisodeStream::EpisodeStream(vla::v1::PolicyService::Stub* stub, absl::Duration timeout)
+    : stub_(stub), deadline_(DeadlineAfter(timeout)) {}
 
 EpisodeStream::~EpisodeStream() {
-  if (!finished_) {
+  if (stream_ != nullptr && !finished_) {
     context_.TryCancel();
     (void)stream_->Finish();
   }
@@ -162,6 +188,7 @@ absl::StatusOr<vla::v1::StreamEpisodeResponse> EpisodeStream::RoundTrip(
     return absl::FailedPreconditionError(
         absl::StrCat("stream already finished: ", FormatStatus(final_status_)));
   }
+  if (stream_ == nullptr) return absl::FailedPreconditionError("stream: Start was not called");
   vla::v1::StreamEpisodeResponse reply;
   if (stream_->Write(msg) && stream_->Read(&reply)) return reply;
   // The stream broke: the real reason is in the final status.
@@ -177,8 +204,12 @@ absl::StatusOr<vla::v1::StreamEpisodeResponse> EpisodeStream::RoundTrip(
 
 absl::StatusOr<vla::v1::StartEpisodeResponse> EpisodeStream::Start(
     const vla::v1::StartEpisodeRequest& req) {
+  if (stream_ != nullptr) return absl::FailedPreconditionError("stream: Start called twice");
   vla::v1::StreamEpisodeRequest msg;
-  *msg.mutable_start() = req;
+  *msg.mutable_start() = WithSessionId(req);
+  context_.set_deadline(deadline_);
+  AddSessionMetadata(&context_, msg.start().session_id());
+  stream_ = stub_->StreamEpisode(&context_);
   absl::StatusOr<vla::v1::StreamEpisodeResponse> reply = RoundTrip(msg);
   if (!reply.ok()) return reply.status();
   if (!reply->has_started()) {
@@ -199,6 +230,7 @@ absl::StatusOr<vla::v1::StepResponse> EpisodeStream::Step(const vla::v1::StepReq
 }
 
 absl::Status EpisodeStream::Finish() {
+  if (stream_ == nullptr) return absl::FailedPreconditionError("stream: Start was not called");
   if (!finished_) {
     (void)stream_->WritesDone();
     // The server sends nothing after the half-close; drain defensively.
@@ -266,10 +298,12 @@ absl::StatusOr<vla::v1::PredictResponse> PolicyClient::Predict(const vla::v1::Pr
 
 absl::StatusOr<vla::v1::StartEpisodeResponse> PolicyClient::StartEpisode(
     const vla::v1::StartEpisodeRequest& req) {
+  const vla::v1::StartEpisodeRequest sent = WithSessionId(req);
   grpc::ClientContext ctx;
   SetDeadline(&ctx);
+  AddSessionMetadata(&ctx, sent.session_id());
   vla::v1::StartEpisodeResponse resp;
-  absl::Status s = FromGrpcStatus(stub_->StartEpisode(&ctx, req, &resp));
+  absl::Status s = FromGrpcStatus(stub_->StartEpisode(&ctx, sent, &resp));
   if (!s.ok()) return s;
   return resp;
 }
@@ -277,6 +311,7 @@ absl::StatusOr<vla::v1::StartEpisodeResponse> PolicyClient::StartEpisode(
 absl::StatusOr<vla::v1::StepResponse> PolicyClient::Step(const vla::v1::StepRequest& req) {
   grpc::ClientContext ctx;
   SetDeadline(&ctx);
+  AddSessionMetadata(&ctx, req.session_id());
   vla::v1::StepResponse resp;
   absl::Status s = FromGrpcStatus(stub_->Step(&ctx, req, &resp));
   if (!s.ok()) return s;
@@ -287,6 +322,7 @@ absl::StatusOr<vla::v1::EndEpisodeResponse> PolicyClient::EndEpisode(
     const std::string& session_id) {
   grpc::ClientContext ctx;
   SetDeadline(&ctx);
+  AddSessionMetadata(&ctx, session_id);
   vla::v1::EndEpisodeRequest req;
   req.set_session_id(session_id);
   vla::v1::EndEpisodeResponse resp;

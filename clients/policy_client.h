@@ -6,6 +6,7 @@
 
 #include <grpcpp/grpcpp.h>
 
+#include <chrono>
 #include <memory>
 #include <string>
 
@@ -18,6 +19,14 @@
 #include "vla/v1/policy.pb.h"
 
 namespace vla::clients {
+
+// The request metadata key that carries the session id on every session RPC (StartEpisode,
+// Step, EndEpisode, StreamEpisode), so that a proxy in front of several replicas can route all
+// calls of a session to the replica that holds it (deploy/nginx/). Lowercase, as gRPC requires.
+inline constexpr char kSessionIdMetadataKey[] = "x-vla-session-id";
+
+// A fresh random 128-bit session id: 32 lowercase hex characters (StartEpisodeRequest's form).
+std::string NewSessionId();
 
 // grpc::Status -> absl::Status with the same code and message.
 absl::Status FromGrpcStatus(const grpc::Status& status);
@@ -52,7 +61,8 @@ struct ClientOptions {
 
 // One episode over a StreamEpisode stream. Not thread-safe; the calls must be made in the
 // order Start, Step*, Finish. The whole stream shares one deadline (see
-// PolicyClient::OpenStream).
+// PolicyClient::OpenStream). The call itself is opened by Start, with the session id (the
+// request's, or a NewSessionId() when it leaves it empty) as kSessionIdMetadataKey metadata.
 class EpisodeStream {
  public:
   ~EpisodeStream();
@@ -74,7 +84,10 @@ class EpisodeStream {
   absl::StatusOr<vla::v1::StreamEpisodeResponse> RoundTrip(
       const vla::v1::StreamEpisodeRequest& msg);
 
+  vla::v1::PolicyService::Stub* stub_;
+  std::chrono::system_clock::time_point deadline_;
   grpc::ClientContext context_;
+  // Null until Start opens the call.
   std::unique_ptr<
       grpc::ClientReaderWriter<vla::v1::StreamEpisodeRequest, vla::v1::StreamEpisodeResponse>>
       stream_;
@@ -93,6 +106,9 @@ class PolicyClient {
 
   absl::StatusOr<vla::v1::GetModelInfoResponse> GetModelInfo();
   absl::StatusOr<vla::v1::PredictResponse> Predict(const vla::v1::PredictRequest& req);
+  // The session RPCs send the session id as kSessionIdMetadataKey metadata. StartEpisode
+  // chooses the id itself (NewSessionId) when `req` leaves it empty, so that the first call of
+  // a session is routed by it too.
   absl::StatusOr<vla::v1::StartEpisodeResponse> StartEpisode(
       const vla::v1::StartEpisodeRequest& req);
   absl::StatusOr<vla::v1::StepResponse> Step(const vla::v1::StepRequest& req);

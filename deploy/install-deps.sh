@@ -19,6 +19,7 @@ PACKAGES=(
   openssl  # tests/e2e/make_test_pki.sh: the throwaway PKI of the security tests
   prometheus  # promtool + a real Prometheus for tests/deploy (scrape, rules, config checks)
   python3 python3-yaml  # tests/deploy/test_deploy.py
+  nginx  # deploy/nginx: the session-affinity gRPC proxy of tests/e2e/nginx_affinity_e2e_test.cc
 )
 
 SUDO=""

@@ -109,6 +109,27 @@ absl::Status ApplyParams(const pb::ReuseParams& in, selection::PolicyParams* p, 
   return absl::OkStatus();
 }
 
+// The session routing metadata (proto/vla/v1/policy.proto; clients' kSessionIdMetadataKey).
+constexpr char kSessionIdMetadataKey[] = "x-vla-session-id";
+
+// When the caller sent session routing metadata, it must name the request's session: a proxy
+// routes the call by the metadata, so a mismatch would reach the session's replica only by
+// chance. INVALID_ARGUMENT then, on a single server too, so the client bug shows at once.
+// Absent metadata is fine (a direct caller needs none).
+absl::Status CheckSessionMetadata(const grpc::CallbackServerContext& ctx,
+                                  const std::string& session_id) {
+  const auto range = ctx.client_metadata().equal_range(kSessionIdMetadataKey);
+  for (auto it = range.first; it != range.second; ++it) {
+    const std::string value(it->second.data(), it->second.size());
+    if (value != session_id) {
+      return absl::InvalidArgumentError(absl::StrCat("session_id \"", session_id,
+                                                     "\" does not match its ", kSessionIdMetadataKey,
+                                                     " metadata \"", value, "\""));
+    }
+  }
+  return absl::OkStatus();
+}
+
 }  // namespace
 
 grpc::Status ToGrpcStatus(const absl::Status& s) {
@@ -297,6 +318,10 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::StartEpisode(grpc::CallbackServerCo
   auto* reactor = ctx->DefaultReactor();
   std::string identity;
   if (!Admit(ctx, reactor, "StartEpisode", &identity)) return reactor;
+  if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
+    FinishRpc(reactor, "StartEpisode", s, metrics_);
+    return reactor;
+  }
   auto config = ToEpisodeConfig(*req);
   if (!config.ok()) {
     FinishRpc(reactor, "StartEpisode", config.status(), metrics_);
@@ -317,6 +342,10 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::Step(grpc::CallbackServerContext* c
   auto* reactor = ctx->DefaultReactor();
   std::string identity;
   if (!Admit(ctx, reactor, "Step", &identity)) return reactor;
+  if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
+    FinishRpc(reactor, "Step", s, metrics_);
+    return reactor;
+  }
   const auto received = Clock::now();
   if (req->session_id().empty()) {
     FinishRpc(reactor, "Step", absl::InvalidArgumentError("session_id is empty"), metrics_);
@@ -343,6 +372,10 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::EndEpisode(grpc::CallbackServerCont
   auto* reactor = ctx->DefaultReactor();
   std::string identity;
   if (!Admit(ctx, reactor, "EndEpisode", &identity)) return reactor;
+  if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
+    FinishRpc(reactor, "EndEpisode", s, metrics_);
+    return reactor;
+  }
   Metrics* metrics = metrics_;
   worker_->SubmitEnd(req->session_id(), [reactor, resp, metrics](absl::StatusOr<EndReply> r) {
     if (r.ok()) {

@@ -7,7 +7,8 @@
             result.action, result.tokens, result.stats["reuse_ratio"]
 """
 from .adapter import VlaPolicy
-from .client import Episode, EpisodeSummary, ModelInfo, PolicyClient, StepResult
+from .client import (SESSION_ID_METADATA_KEY, Episode, EpisodeSummary, ModelInfo, PolicyClient,
+                     StepResult, new_session_id)
 from .errors import (AlreadyExistsError, DeadlineExceededError, FailedPreconditionError,
                      InvalidArgumentError, NotFoundError, PolicyError, ResourceExhaustedError,
                      UnauthenticatedError, UnavailableError)
@@ -18,6 +19,6 @@ __all__ = [
     "PolicyError", "InvalidArgumentError", "NotFoundError", "FailedPreconditionError",
     "AlreadyExistsError", "ResourceExhaustedError", "UnavailableError", "DeadlineExceededError",
     "UnauthenticatedError",
-    "to_proto",
+    "to_proto", "new_session_id", "SESSION_ID_METADATA_KEY",
 ]
 __version__ = "0.1.0"

@@ -1,9 +1,10 @@
 """PolicyClient and Episode: the vla.v1.PolicyService over a grpc channel."""
 from __future__ import annotations
 
+import secrets
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence, TypeVar, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, TypeVar, Union
 
 import grpc
 import numpy as np
@@ -18,6 +19,23 @@ T = TypeVar("T")
 #: Status codes after which a Step is resent with the same timestep (the server answers a
 #: resent last timestep with the stored reply, so a lost reply costs no second inference).
 RETRYABLE_CODES = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+
+#: The request metadata key that carries the session id on every session RPC, so that a proxy
+#: in front of several replicas routes all calls of a session to the replica that holds it
+#: (deploy/nginx/ in the repository).
+SESSION_ID_METADATA_KEY = "x-vla-session-id"
+
+
+def new_session_id() -> str:
+    """A fresh random 128-bit session id: 32 lowercase hex characters."""
+    return secrets.token_hex(16)
+
+
+def _session_metadata(session_id: str) -> Tuple[Tuple[str, str], ...]:
+    """The routing metadata of a session RPC. None for an empty id, or for one that is no
+    valid header value (the server rejects such an id anyway)."""
+    ok = session_id and session_id.isascii() and session_id.isprintable()
+    return ((SESSION_ID_METADATA_KEY, session_id),) if ok else ()
 
 
 def _enum(enum_type: Any, value: Union[int, str, None], prefix: str) -> int:
@@ -140,9 +158,11 @@ class PolicyClient:
         self._stub = pb_grpc.PolicyServiceStub(channel)
 
     # --- plumbing ----------------------------------------------------------------------------
-    def _call(self, fn: Callable[..., T], request: Any, timeout_s: Optional[float] = None) -> T:
+    def _call(self, fn: Callable[..., T], request: Any, timeout_s: Optional[float] = None,
+              metadata: Sequence[Tuple[str, str]] = ()) -> T:
         try:
-            return fn(request, timeout=self.timeout_s if timeout_s is None else timeout_s)
+            return fn(request, timeout=self.timeout_s if timeout_s is None else timeout_s,
+                      metadata=tuple(metadata))
         except grpc.RpcError as e:
             raise errors.from_rpc_error(e) from None
 
@@ -193,7 +213,10 @@ class PolicyClient:
     ) -> "Episode":
         """StartEpisode. `policy` is a ReusePolicy ("infoentropy", "vla_cache", "none",
         "POLICY_FASTV", or the number), `decode_mode` a DecodeMode ("greedy", "verify", ...),
-        `params` ReuseParams fields by name (unset: the server's defaults)."""
+        `params` ReuseParams fields by name (unset: the server's defaults). An empty
+        `session_id` is chosen here (new_session_id()) so that it can be sent as routing
+        metadata on this first call too."""
+        session_id = session_id or new_session_id()
         req = pb.StartEpisodeRequest(
             instruction=instruction, unnorm_key=unnorm_key, session_id=session_id,
             policy=_enum(pb.ReusePolicy, policy, "POLICY_"),
@@ -201,7 +224,7 @@ class PolicyClient:
             relaxed_bins=relaxed_bins)
         if params:
             req.params.CopyFrom(pb.ReuseParams(**params))
-        r = self._call(self._stub.StartEpisode, req)
+        r = self._call(self._stub.StartEpisode, req, metadata=_session_metadata(session_id))
         return Episode(self, r)
 
 
@@ -230,7 +253,8 @@ class Episode:
         attempt = 0
         while True:
             try:
-                r = c._stub.Step(req, timeout=c.timeout_s)
+                r = c._stub.Step(req, timeout=c.timeout_s,
+                                 metadata=_session_metadata(self.session_id))
                 break
             except grpc.RpcError as e:
                 code = e.code() if hasattr(e, "code") else None
@@ -250,7 +274,8 @@ class Episode:
         """EndEpisode: frees the session and returns its summary (idempotent here)."""
         if self.summary is None:
             r = self._client._call(self._client._stub.EndEpisode,
-                                   pb.EndEpisodeRequest(session_id=self.session_id))
+                                   pb.EndEpisodeRequest(session_id=self.session_id),
+                                   metadata=_session_metadata(self.session_id))
             self.summary = EpisodeSummary(
                 session_id=r.session_id, steps=r.steps, mean_reuse_ratio=r.mean_reuse_ratio,
                 total_prefill_flops=r.total_prefill_flops,
