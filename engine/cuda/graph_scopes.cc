@@ -47,6 +47,7 @@ bool GraphScopes::Begin(uint64_t key) {
   diverged_ = false;
   seen_ = Layout{};
   alloc_off_ = 0;
+  stage_off_ = 0;
   current_key_ = key;
   auto it = graphs_.find(key);
   if (it == graphs_.end()) {
@@ -147,8 +148,8 @@ const void* GraphScopes::Stage(const void* host, size_t bytes) {
     diverged_ = true;
     return nullptr;
   }
-  size_t off = 0;
-  for (size_t j = 0; j < i; ++j) off += want.stages[j];
+  const size_t off = stage_off_;
+  stage_off_ += want.stages[i];
   seen_.stages.push_back(want.stages[i]);
   std::memcpy(current_->host_stage + off, host, bytes);
   return current_->arena.get() + current_->stage_base + off;

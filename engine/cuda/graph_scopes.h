@@ -99,7 +99,7 @@ class GraphScopes {
   uint64_t current_key_ = 0;
   bool diverged_ = false;
   Layout seen_;  // this scope's layout so far
-  size_t alloc_off_ = 0;
+  size_t alloc_off_ = 0, stage_off_ = 0;  // next arena offsets of this scope
   int64_t captures_ = 0, replays_ = 0, aborts_ = 0;
 };
 
