@@ -36,3 +36,14 @@ foreach(t vla_unit_tests vla_ops_tests)
     add_dependencies(${t} vla_tiny_model)
   endif()
 endforeach()
+
+# The soak benchmark's short form (tests/bench/soak.sh, ~45 s): 6 rounds x 12 sessions x 2 steps
+# against one server; fails when its round-end or peak RSS grows by more than 10 % after 2
+# warm-up rounds, or on any error. The full benchmark: tests/bench/soak-notes.md.
+if(VLA_BUILD_SERVER)
+  add_test(NAME soak_short COMMAND ${CMAKE_SOURCE_DIR}/tests/bench/soak.sh)
+  set(soak_env BUILD_DIR=${CMAKE_BINARY_DIR} OUT=${CMAKE_BINARY_DIR}/soak-short ROUNDS=6
+    WARMUP_ROUNDS=2 SESSIONS=12 STEPS=2 POLICIES=default,vla_cache MAX_GROWTH_PCT=10
+    ROUND_TIMEOUT_S=120 ENFORCE=1)
+  set_tests_properties(soak_short PROPERTIES TIMEOUT 300 ENVIRONMENT "${soak_env}")
+endif()

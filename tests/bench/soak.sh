@@ -13,8 +13,9 @@
 #
 # Environment: BUILD_DIR (build), OUT (BUILD_DIR/soak-DATE), SESSIONS, STEPS, ROUNDS,
 # WARMUP_ROUNDS (4), SAMPLE_S (1), POLICIES (default,vla_cache,fastv,none), TOLERANCE_PCT (2),
-# SERVER_FLAGS (extra vla-server flags), ROUND_TIMEOUT_S (3600), RPC_TIMEOUT_S (600), ENFORCE=1
-# (exit 1 when not flat).
+# SERVER_FLAGS (extra vla-server flags), ROUND_TIMEOUT_S (3600), RPC_TIMEOUT_S (600),
+# MAX_GROWTH_PCT (judge "bounded growth" instead of ±TOLERANCE_PCT: the short CI form), ENFORCE=1
+# (exit 1 when not flat / not bounded).
 # Writes OUT/rss.tsv, OUT/rounds.tsv, OUT/round-N.json (vla-loadgen reports), OUT/soak.json.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -37,6 +38,7 @@ for b in "$SERVER" "$LOADGEN"; do
   [[ -x "$b" ]] || { echo "soak.sh: $b is missing: build vla-server and vla-loadgen" >&2; exit 2; }
 done
 mkdir -p "$OUT"
+rm -f "$OUT/ready.json"
 say() { echo "== soak.sh [$(date -u +%H:%M:%S)]: $*"; }
 
 server_args=(--listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 --ready_file="$OUT/ready.json")
@@ -122,8 +124,9 @@ wait "$sampler_pid" 2>/dev/null || true
 sampler_pid=""
 
 report_rc=0
-python3 tests/bench/soak_report.py "$OUT" --warmup_rounds="$WARMUP_ROUNDS" \
-  --tolerance_pct="$TOLERANCE_PCT" || report_rc=$?
+report_args=(--warmup_rounds="$WARMUP_ROUNDS" --tolerance_pct="$TOLERANCE_PCT")
+[[ -n "${MAX_GROWTH_PCT:-}" ]] && report_args+=(--max_growth_pct="$MAX_GROWTH_PCT")
+python3 tests/bench/soak_report.py "$OUT" "${report_args[@]}" || report_rc=$?
 if [[ $report_rc -ne 0 && "${ENFORCE:-0}" == 1 ]]; then exit 1; fi
 [[ $report_rc -le 1 ]] || exit "$report_rc"
 exit 0

@@ -8,8 +8,10 @@ first --warmup_rounds:
   peak       the highest sampled VmRSS during a round (live sessions' KV caches included).
 For each: median, min, max, the largest deviation from the median (the "±" figure), the drift
 from the first to the last round, and a least-squares slope in % per 1,000 steps. Flat means
-every value of both series lies within ±tolerance of its median. Writes OUT/soak.json.
-Exit status: 0 flat, 1 not flat, 2 unusable data.
+every value of both series lies within ±tolerance of its median. With --max_growth_pct the
+verdict is "bounded" instead (the short CI form): neither series' last value exceeds its first
+by more than that. Writes OUT/soak.json. Exit status: 0 flat (or bounded), 1 not, 2 unusable
+data.
 """
 
 import argparse
@@ -56,6 +58,7 @@ def main():
     ap.add_argument("out_dir")
     ap.add_argument("--warmup_rounds", type=int, default=4)
     ap.add_argument("--tolerance_pct", type=float, default=2.0)
+    ap.add_argument("--max_growth_pct", type=float, default=None)
     args = ap.parse_args()
 
     rounds = read_tsv(os.path.join(args.out_dir, "rounds.tsv"))
@@ -100,6 +103,9 @@ def main():
         "round_end": end_series,
         "peak": peak_series,
         "flat": end_series["flat"] and peak_series["flat"],
+        "max_growth_pct": args.max_growth_pct,
+        "bounded": None if args.max_growth_pct is None else all(
+            s["drift_pct"] <= args.max_growth_pct for s in (end_series, peak_series)),
         "per_round": [
             {"round": int(r["round"]), "policy": r["policy"], "steps_total": int(r["steps_total"]),
              "round_end_kb": int(r["vmrss_kb"]), "rss_anon_kb": int(r["rss_anon_kb"]),
@@ -126,6 +132,11 @@ def main():
               f"-> {'flat' if s['flat'] else 'NOT flat'} (±{args.tolerance_pct} %)")
     print(f"sessions active at round ends: {report['sessions_active_at_round_ends']}; "
           f"KV bytes used: {report['kv_used_bytes_at_round_ends']}")
+    if args.max_growth_pct is not None:
+        print(f"growth after warm-up (last vs first): round_end {end_series['drift_pct']:+.2f} %, "
+              f"peak {peak_series['drift_pct']:+.2f} % -> "
+              f"{'bounded' if report['bounded'] else 'NOT bounded'} (<= {args.max_growth_pct} %)")
+        return 0 if report["bounded"] else 1
     return 0 if report["flat"] else 1
 
 
