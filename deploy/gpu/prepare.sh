@@ -174,6 +174,10 @@ stage() {
   [[ -d "$BUILD/models" ]] && cp -r "$BUILD/models" "$tmp/$BUILD_DIR/"
   # Test data the build fetched (e.g. the Llama-2 tokenizer), if any.
   [[ -d "$BUILD/testdata" ]] && cp -r "$BUILD/testdata" "$tmp/$BUILD_DIR/"
+  # The static-camera video of the policy e2e tests (Debian's opencv-doc, 8 MB; the GPU machine
+  # has no such package): run-on-gpu.sh points VLA_VTEST_AVI at it.
+  local vtest=/usr/share/doc/opencv-doc/examples/data/vtest.avi
+  if [[ -f "$vtest" ]]; then mkdir -p "$tmp/$BUILD_DIR/data" && cp "$vtest" "$tmp/$BUILD_DIR/data/"; fi
   {
     echo "built: $(date -u +%Y-%m-%dT%H:%M:%SZ) on $(hostname) ($(. /etc/os-release; echo "$PRETTY_NAME"), $(ldd --version | head -1))"
     echo "commit: $(git -C "$SRC" rev-parse HEAD) $(git -C "$SRC" diff --quiet HEAD && echo clean || echo '+ uncommitted changes')"

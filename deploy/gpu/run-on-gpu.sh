@@ -100,7 +100,7 @@ if [[ ! -f .gpu-stage/bundle.tar.xz ]]; then
   exit 2
 fi
 note "unpacking .gpu-stage/bundle.tar.xz"
-rm -rf build-gpu/bin build-gpu/lib build-gpu/lib-fallback build-gpu/models
+rm -rf build-gpu/bin build-gpu/lib build-gpu/lib-fallback build-gpu/models build-gpu/data
 tar -C "$ROOT" -xJf .gpu-stage/bundle.tar.xz || { note "unpack failed"; exit 2; }
 # The tests read the source/binary dirs compiled in at prepare time: make that path this tree.
 SRC_DIR=$(sed -n 's/^source dir compiled in: //p' build-gpu/manifest.txt)
@@ -140,6 +140,10 @@ for so in libcuda.so.1 libcublasLt.so.13 libcublas.so.13 libcudart.so.13; do
     fi
   fi
 done
+# The carried static-camera video for the policy e2e tests (prepare.sh stages it).
+if [[ -z "${VLA_VTEST_AVI:-}" && -f "$ROOT/build-gpu/data/vtest.avi" ]]; then
+  export VLA_VTEST_AVI="$ROOT/build-gpu/data/vtest.avi"
+fi
 vrun() { LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$@"; }
 export VLA_LIBS BIN WORK OUT ROOT BENCH_STEPS BENCH_BATCHES BENCH_REUSE ANCHOR_BATCHES BENCH_DECODE BENCH_HOLD
 export -f vrun

@@ -33,14 +33,22 @@ inline std::string VtestPath() {
 
 class TestServer {
  public:
-  // Spawns vla-server with its logs and ready file under `tmp`; `extra` flags are appended.
+  // Spawns vla-server with its logs and ready file under `tmp`; `extra` flags are appended (a
+  // later flag wins). The server runs on the CPU backend (--device=cpu) unless `extra` says
+  // otherwise: the e2e tests compare tokens bit for bit across runs, modes and batches, which
+  // the CPU reference guarantees; on CUDA such comparisons hold only up to bf16 rounding (the
+  // verify-in-prefill rows go through the prefill's GEMMs, greedy's through the decode GEMV),
+  // and tests/ops checks the CUDA backend against the CPU one.
   explicit TestServer(const std::string& tmp, std::vector<std::string> extra = {})
       : ready_file_(tmp + "/ready.json"),
         log_out_(tmp + "/server.out"),
         log_err_(tmp + "/server.err") {
-    std::vector<std::string> args = {ServerBinary(), "--listen=127.0.0.1:0",
-                                     "--metrics_listen=127.0.0.1:0", "--ready_file=" + ready_file_,
-                                     std::string("--model=") + VLA_DEFAULT_MODEL_DIR};
+    std::vector<std::string> args = {ServerBinary(),
+                                     "--listen=127.0.0.1:0",
+                                     "--metrics_listen=127.0.0.1:0",
+                                     "--ready_file=" + ready_file_,
+                                     std::string("--model=") + VLA_DEFAULT_MODEL_DIR,
+                                     "--device=cpu"};
     args.insert(args.end(), extra.begin(), extra.end());
     process_ = ChildProcess::Spawn(args, log_out_, log_err_);
   }

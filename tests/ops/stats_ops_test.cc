@@ -1,6 +1,7 @@
 // The attention-statistics ops, CUDA vs CPU: HeadMean over AttentionProbs-shaped rows and
 // RowEntropy of distributions. Tolerance kTolElementwise = 8e-3 (op_test_util.h): f32 sums over
 // heads / keys, one bf16 rounding of the stored result plus the rounding of the inputs' sum.
+#include <cmath>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -65,7 +66,20 @@ TEST_F(StatsOpsTest, RowEntropyIntoARowOfALargerTensor) {
     std::vector<float> want, got;
     run(cpu(), &want);
     run(cuda(), &got);
-    EXPECT_TRUE(RelClose(got, want, c.rows, kTolElementwise, what));
+    if (c.cols == 1) {
+      // One certain outcome: the entropy is −ln(1 + 1e-10) ≈ −1e-10, below f32's resolution
+      // next to 1 (CUDA's logf gives 0), so compare absolutely.
+      ASSERT_EQ(got.size(), want.size());
+      for (size_t i = 0; i < got.size(); ++i) {
+        if (std::isnan(want[i])) {  // the poisoned rows around the output row stay untouched
+          EXPECT_TRUE(std::isnan(got[i])) << what << ": element " << i;
+        } else {
+          EXPECT_NEAR(got[i], want[i], 1e-6) << what << ": element " << i;
+        }
+      }
+    } else {
+      EXPECT_TRUE(RelClose(got, want, c.rows, kTolElementwise, what));
+    }
   }
 }
 

@@ -50,6 +50,13 @@ using openvla::RgbImage;
 using openvla::Session;
 
 constexpr double kTolModel = 2e-2;
+// Attention statistics (probabilities, their head means and entropies), kTolStats = 6e-2: a
+// probability is exp of a score q·k·scale whose bf16 inputs (q, k rounded to 2^-8 relative, and
+// carrying the activations' error from the layers before) move it by ≈ 2^-8 · |score| absolute,
+// i.e. the probability by that much relative: 1–4 % for the scores of the 16-layer tiny model
+// (measured on an H200, 2026-12-15: 3.4e-2 on the text→vision mean, 2.4e-2 on layer 1). A wrong
+// mask, row or position moves them by O(1) (a masked key's probability is exactly 0).
+constexpr double kTolStats = 6e-2;
 constexpr double kTolSameBackend = 1e-2;
 constexpr double kGuard = 3e-2;
 
@@ -324,12 +331,12 @@ TEST_F(ModelTest, CudaMatchesCpuOnAttentionStatistics) {
   VLA_ASSERT_OK_AND_ASSIGN(std::vector<Trace> got, RunStep(cuda(), {&ig, 1}, nullptr));
   const AttentionStats &g = got[0].stats, &w = want[0].stats;
   EXPECT_EQ(g.num_text, w.num_text);
-  EXPECT_TRUE(RelClose(g.text_to_vision_mean, w.text_to_vision_mean, kNumVisualTokens, kTolModel,
-                       "text->vision mean attention (tolerance 2e-2)"));
+  EXPECT_TRUE(RelClose(g.text_to_vision_mean, w.text_to_vision_mean, kNumVisualTokens, kTolStats,
+                       "text->vision mean attention (tolerance 6e-2)"));
   ASSERT_EQ(g.layer_text_to_vision.size(), 2u);
   for (size_t l = 0; l < 2; ++l) {
     EXPECT_TRUE(RelClose(g.layer_text_to_vision[l], w.layer_text_to_vision[l], kNumVisualTokens,
-                         kTolModel, absl::StrCat("layer ", l, " text->vision (tolerance 2e-2)")));
+                         kTolStats, absl::StrCat("layer ", l, " text->vision (tolerance 6e-2)")));
   }
   EXPECT_TRUE(
       RelClose(g.layer_entropy, w.layer_entropy, 0, kTolModel, "layer entropies (tolerance 2e-2)"));
@@ -363,7 +370,11 @@ TEST_F(ModelTest, ReuseOnIdenticalFrameMatchesFullRecomputeOnCuda) {
   std::vector<std::vector<int>> forced = {want[0].tokens};
   VLA_ASSERT_OK_AND_ASSIGN(std::vector<Trace> got, RunStep(cuda(), {&reused, 1}, &forced));
   const int n = s->prompt_length;
-  EXPECT_EQ(got[0].tokens_per_layer, (std::vector<int>{n, n - kNumVisualTokens}));
+  // Layer 0 computes every prompt row; from layer 1 on the 256 reused visual rows are skipped.
+  std::vector<int> rows(want[0].tokens_per_layer.size(), n - kNumVisualTokens);
+  ASSERT_FALSE(rows.empty());
+  rows[0] = n;
+  EXPECT_EQ(got[0].tokens_per_layer, rows);
   Trace expected = want[0];
   expected.tokens_per_layer = got[0].tokens_per_layer;  // fewer rows is the point
   ExpectTracesAgree(got[0], expected, kTolSameBackend,
