@@ -17,13 +17,17 @@ foreach(proto ${VLA_PROTO_FILES})
   get_filename_component(stem ${proto} NAME_WE)
   set(base ${VLA_PROTO_OUT}/${dir}/${stem})
   set(outs ${base}.pb.cc ${base}.pb.h ${base}.grpc.pb.cc ${base}.grpc.pb.h)
+  set(grpc_opts "")
+  if(proto MATCHES "^vla/")  # the service's request parsing: vla/v1/request_parsing.h
+    set(grpc_opts "additional_header_includes=vla/v1/request_parsing.h:")
+  endif()
   add_custom_command(
     OUTPUT ${outs}
     COMMAND ${CMAKE_COMMAND} -E make_directory ${VLA_PROTO_OUT}
     COMMAND ${VLA_PROTOC}
       -I ${CMAKE_CURRENT_SOURCE_DIR}
       --cpp_out=${VLA_PROTO_OUT}
-      --grpc_out=${VLA_PROTO_OUT}
+      --grpc_out=${grpc_opts}${VLA_PROTO_OUT}
       --plugin=protoc-gen-grpc=${GRPC_CPP_PLUGIN}
       ${CMAKE_CURRENT_SOURCE_DIR}/${proto}
     DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/${proto}
@@ -33,8 +37,10 @@ foreach(proto ${VLA_PROTO_FILES})
   list(APPEND VLA_PROTO_HDRS ${base}.pb.h ${base}.grpc.pb.h)
 endforeach()
 
-add_library(vla_proto STATIC ${VLA_PROTO_SRCS} ${VLA_PROTO_HDRS})
-target_include_directories(vla_proto PUBLIC ${VLA_PROTO_OUT})
+# vla/v1/request_parsing.h: the server's request parsing (why: that header); the generated
+# policy.grpc.pb.h includes it (grpc_opts above).
+add_library(vla_proto STATIC ${VLA_PROTO_SRCS} ${VLA_PROTO_HDRS} vla/v1/request_parsing.cc)
+target_include_directories(vla_proto PUBLIC ${VLA_PROTO_OUT} ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(vla_proto PUBLIC protobuf::libprotobuf PkgConfig::GRPCPP)
 # Generated code is not ours to lint.
 set_target_properties(vla_proto PROPERTIES CXX_CLANG_TIDY "")

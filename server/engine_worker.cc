@@ -83,7 +83,10 @@ struct EngineWorker::Job {
 
 EngineWorker::EngineWorker(WorkerOptions options, std::unique_ptr<openvla::Pipeline> pipeline,
                            Metrics* metrics)
-    : options_(options), pipeline_(std::move(pipeline)), metrics_(metrics) {
+    : options_(options),
+      pipeline_(std::move(pipeline)),
+      metrics_(metrics),
+      gone_(static_cast<size_t>(std::max(0, options.remembered_sessions))) {
   // SparseVLM's previous-step raters read the prefill's input embeddings, which the engine
   // exposes only through its named-intermediate hook (model.h DumpFn, "llm.inputs_embeds":
   // [BOS | 256 visual | text] of every item of the batch, in batch order).
@@ -267,6 +270,7 @@ void EngineWorker::RunStart(Job& job) {
   reply.ttl_seconds = static_cast<double>(options_.session_ttl.count());
   reply.unnorm_key = rec->engine->unnorm_key;
   reply.decode_mode = c.decode_mode;
+  gone_.Forget(id);  // a client-chosen id may name a session that ended before
   sessions_[id] = std::move(rec);
   if (metrics_) metrics_->SessionEvent("started");
   job.start_done(std::move(reply));
@@ -276,9 +280,12 @@ absl::StatusOr<EngineWorker::SessionRecord*> EngineWorker::FindSession(const std
                                                                         const std::string& owner) {
   auto it = sessions_.find(id);
   if (it != sessions_.end() && it->second->config.owner == owner) return it->second.get();
-  auto expired = expired_.find(id);
-  if (expired != expired_.end() && expired->second.owner == owner) {
-    return absl::NotFoundError(absl::StrCat("session ", id, " expired"));
+  if (const SessionHistory::Entry* gone = gone_.Find(id); gone != nullptr && gone->owner == owner) {
+    if (gone->fate == SessionHistory::Fate::kEnded) {
+      return absl::FailedPreconditionError(absl::StrCat("session ", id, " has ended"));
+    }
+    return absl::NotFoundError(absl::StrCat("session ", id, " expired (idle for more than its ",
+                                            options_.session_ttl.count(), " s TTL)"));
   }
   return absl::NotFoundError(absl::StrCat("unknown session ", id));
 }
@@ -296,6 +303,7 @@ void EngineWorker::RunEnd(Job& job) {
   }
   reply.total_prefill_flops = r.sum_prefill;
   reply.total_full_prefill_flops = r.sum_full;
+  gone_.Remember(job.session_id, SessionHistory::Fate::kEnded, r.config.owner);
   sessions_.erase(job.session_id);
   if (metrics_) metrics_->SessionEvent("ended");
   job.end_done(std::move(reply));
@@ -305,16 +313,12 @@ void EngineWorker::Expire() {
   const auto now = Clock::now();
   for (auto it = sessions_.begin(); it != sessions_.end();) {
     if (now - it->second->last_used > options_.session_ttl) {
-      expired_[it->first] = {now, it->second->config.owner};
+      gone_.Remember(it->first, SessionHistory::Fate::kExpired, it->second->config.owner);
       it = sessions_.erase(it);
       if (metrics_) metrics_->SessionEvent("expired");
     } else {
       ++it;
     }
-  }
-  // Remember expired ids for one more TTL so that their error says "expired".
-  for (auto it = expired_.begin(); it != expired_.end();) {
-    it = now - it->second.at > options_.session_ttl ? expired_.erase(it) : std::next(it);
   }
 }
 

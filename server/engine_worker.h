@@ -20,6 +20,7 @@
 #include "engine/openvla/pipeline.h"
 #include "server/episode_types.h"
 #include "server/metrics.h"
+#include "server/session_history.h"
 
 namespace vla::server {
 
@@ -28,6 +29,9 @@ struct WorkerOptions {
   std::chrono::seconds session_ttl{600};
   int max_sessions = 1024;
   selection::PolicyKind default_policy = selection::PolicyKind::kInfoEntropy;
+  // How many expired or ended session ids are remembered (the newest), so that a call on one
+  // says "expired" / "has ended" rather than "unknown session" (server/session_history.h).
+  int remembered_sessions = 4096;
 };
 
 class EngineWorker {
@@ -66,9 +70,10 @@ class EngineWorker {
   void RunStart(Job& job);
   void RunEnd(Job& job);
   void RunSteps(std::vector<Job*>& steps);
-  // The live session `id` if `owner` started it; else NOT_FOUND, the same for an unknown id
-  // and for another identity's session ("expired" only to the identity that owned it).
-  // Called on the engine thread.
+  // The live session `id` if `owner` started it. Else, to the identity that owned it, a
+  // remembered expired id answers NOT_FOUND "session ... expired" and an ended one
+  // FAILED_PRECONDITION "session ... has ended"; anything else (an unknown or forgotten id,
+  // another identity's session) NOT_FOUND "unknown session ...". Called on the engine thread.
   absl::StatusOr<SessionRecord*> FindSession(const std::string& id, const std::string& owner);
   void Expire();
   void UpdateGauges();
@@ -83,11 +88,7 @@ class EngineWorker {
   std::thread thread_;
   // Engine-thread state.
   std::map<std::string, std::unique_ptr<SessionRecord>> sessions_;
-  struct ExpiredSession {
-    Clock::time_point at;
-    std::string owner;
-  };
-  std::map<std::string, ExpiredSession> expired_;  // recently expired ids, for the message
+  SessionHistory gone_;  // recently expired or ended ids, for the messages
   // Input embeddings captured during the running Pipeline::Step, one entry per batch item
   // (empty when no item wants them).
   struct EmbedCapture {

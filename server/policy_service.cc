@@ -6,6 +6,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "engine/tokenizer/tokenizer.h"
+#include "vla/v1/request_parsing.h"
 
 namespace vla::server {
 namespace {
@@ -210,6 +211,20 @@ bool PolicyServiceImpl::Admit(grpc::CallbackServerContext* ctx, grpc::ServerUnar
   return true;
 }
 
+absl::Status CheckUtf8(const google::protobuf::Message& request) {
+  const std::string field = pb::FindInvalidUtf8(request);
+  if (field.empty()) return absl::OkStatus();
+  return absl::InvalidArgumentError(
+      absl::StrCat(field, ": not valid UTF-8 (every string field must be UTF-8)"));
+}
+
+bool PolicyServiceImpl::CheckStrings(const google::protobuf::Message& request,
+                                     grpc::ServerUnaryReactor* reactor, const char* rpc) const {
+  absl::Status s = CheckUtf8(request);
+  if (!s.ok()) FinishRpc(reactor, rpc, s, metrics_);
+  return s.ok();
+}
+
 absl::StatusOr<openvla::RgbImage> PolicyServiceImpl::ToFrame(const pb::Image& image,
                                                              double* decode_ms) const {
   const auto t0 = Clock::now();
@@ -233,11 +248,16 @@ absl::StatusOr<openvla::RgbImage> PolicyServiceImpl::ToFrame(const pb::Image& im
 
 absl::StatusOr<EpisodeConfig> PolicyServiceImpl::ToEpisodeConfig(
     const pb::StartEpisodeRequest& req) const {
+  return server::ToEpisodeConfig(req, worker_->options().default_policy);
+}
+
+absl::StatusOr<EpisodeConfig> ToEpisodeConfig(const pb::StartEpisodeRequest& req,
+                                              selection::PolicyKind default_policy) {
   EpisodeConfig c;
   c.instruction = req.instruction();
   c.unnorm_key = req.unnorm_key();
   c.session_id = req.session_id();
-  auto kind = FromProto(req.policy(), worker_->options().default_policy);
+  auto kind = FromProto(req.policy(), default_policy);
   if (!kind.ok()) return kind.status();
   c.policy = *kind;
   if (req.has_params()) {
@@ -290,6 +310,7 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::Predict(grpc::CallbackServerContext
   auto* reactor = ctx->DefaultReactor();
   std::string identity;
   if (!Admit(ctx, reactor, "Predict", &identity)) return reactor;
+  if (!CheckStrings(*req, reactor, "Predict")) return reactor;
   const auto received = Clock::now();
   double decode_ms = 0;
   auto frame = ToFrame(req->image(), &decode_ms);
@@ -318,6 +339,7 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::StartEpisode(grpc::CallbackServerCo
   auto* reactor = ctx->DefaultReactor();
   std::string identity;
   if (!Admit(ctx, reactor, "StartEpisode", &identity)) return reactor;
+  if (!CheckStrings(*req, reactor, "StartEpisode")) return reactor;
   if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
     FinishRpc(reactor, "StartEpisode", s, metrics_);
     return reactor;
@@ -342,6 +364,7 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::Step(grpc::CallbackServerContext* c
   auto* reactor = ctx->DefaultReactor();
   std::string identity;
   if (!Admit(ctx, reactor, "Step", &identity)) return reactor;
+  if (!CheckStrings(*req, reactor, "Step")) return reactor;
   if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
     FinishRpc(reactor, "Step", s, metrics_);
     return reactor;
@@ -372,6 +395,7 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::EndEpisode(grpc::CallbackServerCont
   auto* reactor = ctx->DefaultReactor();
   std::string identity;
   if (!Admit(ctx, reactor, "EndEpisode", &identity)) return reactor;
+  if (!CheckStrings(*req, reactor, "EndEpisode")) return reactor;
   if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
     FinishRpc(reactor, "EndEpisode", s, metrics_);
     return reactor;

@@ -58,11 +58,24 @@ class PolicyServiceImpl final : public vla::v1::PolicyService::CallbackService {
   // (counted and logged as `rpc`) and returns false.
   bool Admit(grpc::CallbackServerContext* ctx, grpc::ServerUnaryReactor* reactor, const char* rpc,
              std::string* identity) const;
+  // CheckUtf8(request); when that fails, finishes the RPC with the error (as Admit) and returns
+  // false.
+  bool CheckStrings(const google::protobuf::Message& request, grpc::ServerUnaryReactor* reactor,
+                    const char* rpc) const;
 
   ServiceOptions options_;
   EngineWorker* worker_;
   Metrics* metrics_;
 };
+
+// A request whose string fields are not all UTF-8 reaches the service (the server's parsing
+// keeps such bytes: vla/v1/request_parsing.h) and is refused here: INVALID_ARGUMENT naming the
+// first such field ("session_id: not valid UTF-8 ..."). Every RPC checks this first.
+absl::Status CheckUtf8(const google::protobuf::Message& request);
+// The episode a StartEpisodeRequest asks for (`default_policy` when it names none), or
+// INVALID_ARGUMENT. PolicyServiceImpl::ToEpisodeConfig with the worker's default policy.
+absl::StatusOr<EpisodeConfig> ToEpisodeConfig(const vla::v1::StartEpisodeRequest& req,
+                                              selection::PolicyKind default_policy);
 
 // absl::Status → grpc::Status (same code, same message).
 grpc::Status ToGrpcStatus(const absl::Status& s);

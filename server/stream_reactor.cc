@@ -31,6 +31,7 @@ class StreamReactor final
       EndAndFinish(absl::OkStatus());
       return;
     }
+    if (absl::Status s = CheckUtf8(request_); !s.ok()) return EndAndFinish(s);
     if (session_id_.empty()) {
       if (!request_.has_start()) {
         return EndAndFinish(absl::InvalidArgumentError("the first stream message must carry `start`"));
