@@ -16,7 +16,6 @@
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/ascii.h"
@@ -25,6 +24,7 @@
 #include "clients/loadgen.h"
 #include "clients/policy_client.h"
 #include "clients/security_flags.h"
+#include "engine/core/program_usage.h"
 #include "vla/v1/policy.pb.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "Server address HOST:PORT (loopback only).");
@@ -66,7 +66,7 @@ int Usage(const std::string& message) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("Concurrent closed-loop load against a vla-server.");
+  vla::SetProgramUsage("Concurrent closed-loop load against a vla-server.");
   absl::ParseCommandLine(argc, argv);
   using namespace vla::clients;  // NOLINT(build/namespaces)
 

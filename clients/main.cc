@@ -21,7 +21,6 @@
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/ascii.h"
@@ -36,6 +35,7 @@
 #include "clients/policy_client.h"
 #include "clients/policy_compare.h"
 #include "clients/security_flags.h"
+#include "engine/core/program_usage.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "Server address, HOST:PORT.");
 ABSL_FLAG(double, timeout_s, 60.0, "Deadline of each RPC (and each stream message), seconds.");
@@ -255,7 +255,7 @@ int RunCompareCommand(PolicyClient& client) {
 }
 
 int Main(int argc, char** argv) {
-  absl::SetProgramUsageMessage(
+  vla::SetProgramUsage(
       "vla-client [--server=HOST:PORT] info | predict --image=F --instruction=S | episode "
       "--frames=DIR|VIDEO|synthetic --instruction=S --steps=N [--policy=P] [--json] "
       "[--stream] [--overlay_dir=DIR] | compare --frames=... --steps=N [--policies=a,b,...] | "

@@ -3,6 +3,15 @@ find_package(Threads REQUIRED)
 find_package(absl CONFIG REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(SENTENCEPIECE REQUIRED IMPORTED_TARGET sentencepiece)
+# VLA_SENTENCEPIECE_FIRST: Debian's libsentencepiece bundles its own small "absl" flags and
+# exports the globals FLAGS_help and FLAGS_version (32-byte objects), which Abseil's
+# libabsl_flags_usage_internal also defines (1-byte absl::Flag<bool>). Its constructors reach
+# them through the dynamic linker, so if Abseil's library comes first in the executable's
+# NEEDED order they write 32 bytes into Abseil's flags and the statics next to them (a mutex:
+# every ParseCommandLine then aborts, "Mutex corrupt"; seen in the clang sanitizer builds, whose
+# executables list every Abseil library as NEEDED). Linking libsentencepiece before any Abseil
+# library binds its globals to itself. Every target that links PkgConfig::SENTENCEPIECE lists
+# it first.
 find_package(nlohmann_json 3 REQUIRED)
 find_package(ZLIB REQUIRED)
 

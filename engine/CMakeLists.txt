@@ -33,12 +33,14 @@ if(VLA_TOOL_LIB_SRCS)
   target_link_libraries(vla_tools_lib PUBLIC vla_engine absl::flags absl::flags_parse
                         PRIVATE PkgConfig::SENTENCEPIECE nlohmann_json::nlohmann_json)
 endif()
+# libsentencepiece comes first on every link line that has it (see VLA_SENTENCEPIECE_FIRST in
+# cmake/VlaDependencies.cmake).
 foreach(src ${VLA_TOOL_SRCS})
   get_filename_component(stem ${src} NAME_WE)
   string(REPLACE "_" "-" exe "vla-${stem}")
   add_executable(${exe} ${src})
-  target_link_libraries(${exe} PRIVATE vla_engine vla_selection absl::flags absl::flags_parse
-                        PkgConfig::SENTENCEPIECE nlohmann_json::nlohmann_json)
+  target_link_libraries(${exe} PRIVATE PkgConfig::SENTENCEPIECE vla_engine vla_selection
+                        absl::flags absl::flags_parse nlohmann_json::nlohmann_json)
   target_compile_definitions(${exe} PRIVATE VLA_TOOLS_HAVE_SELECTION=1)
   if(TARGET vla_tools_lib)
     target_link_libraries(${exe} PRIVATE vla_tools_lib)

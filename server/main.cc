@@ -12,9 +12,9 @@
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/strings/str_cat.h"
 #include "engine/backend.h"
+#include "engine/core/program_usage.h"
 #include "engine/openvla/pipeline.h"
 #include "server/auth.h"
 #include "server/engine_worker.h"
@@ -65,7 +65,7 @@ int Fail(const absl::Status& s) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("vla-server --model=DIR --listen=HOST:PORT --metrics_listen=HOST:PORT");
+  vla::SetProgramUsage("vla-server --model=DIR --listen=HOST:PORT --metrics_listen=HOST:PORT");
   absl::ParseCommandLine(argc, argv);
   std::signal(SIGINT, OnSignal);
   std::signal(SIGTERM, OnSignal);

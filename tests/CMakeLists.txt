@@ -12,11 +12,12 @@ function(vla_add_gtest_dir name dir)
   target_compile_definitions(${name} PRIVATE
     VLA_SOURCE_DIR="${CMAKE_SOURCE_DIR}" VLA_BINARY_DIR="${CMAKE_BINARY_DIR}"
     VLA_DEFAULT_MODEL_DIR="${VLA_DEFAULT_MODEL_DIR}")
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600 LABELS ${name})
 endfunction()
 
 vla_add_gtest_dir(vla_selection_tests selection vla_selection)
-set(VLA_UNIT_LIBS vla_engine vla_selection PkgConfig::SENTENCEPIECE nlohmann_json::nlohmann_json)
+# PkgConfig::SENTENCEPIECE first: VLA_SENTENCEPIECE_FIRST in cmake/VlaDependencies.cmake.
+set(VLA_UNIT_LIBS PkgConfig::SENTENCEPIECE vla_engine vla_selection nlohmann_json::nlohmann_json)
 if(TARGET vla_tools_lib)
   list(APPEND VLA_UNIT_LIBS vla_tools_lib)
 endif()
@@ -29,7 +30,12 @@ if(VLA_BUILD_SERVER)
   add_subdirectory(deploy)  # deploy_tests: deploy/ against the staged server and a real Prometheus
   if(TARGET vla_e2e_tests)
     add_dependencies(vla_e2e_tests vla-server vla-client vla-loadgen vla_tiny_model)
+    # hardening_e2e_test.cc runs --help of every binary.
+    add_dependencies(vla_e2e_tests vla-bench vla-kernel-bench vla-llama2-tokenizer-from-json)
   endif()
+endif()
+if(VLA_FUZZ AND VLA_BUILD_SERVER)
+  add_subdirectory(fuzz)
 endif()
 foreach(t vla_unit_tests vla_ops_tests)
   if(TARGET ${t})

@@ -52,7 +52,6 @@
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/numbers.h"
@@ -63,6 +62,7 @@
 #include "engine/backend.h"
 #include "engine/checkpoint/model_config.h"
 #include "engine/checkpoint/tensor_table.h"
+#include "engine/core/program_usage.h"
 #include "engine/core/status_macros.h"
 #include "engine/kv_cache/kv_cache.h"
 #include "engine/openvla/action_decoder.h"
@@ -729,7 +729,7 @@ std::string UtcNow() {
 int Main(int argc, char** argv) {
   std::string command;
   for (int i = 0; i < argc; ++i) absl::StrAppend(&command, i ? " " : "", argv[i]);
-  absl::SetProgramUsageMessage(
+  vla::SetProgramUsage(
       "vla-bench [--device=cpu|cuda[:N]] [--batch=1,8,16,32] [--steps=N] [--warmup=N] "
       "[--reuse=none,infoentropy,fixed:F] [--tiny] [--json=PATH]");
   absl::ParseCommandLine(argc, argv);

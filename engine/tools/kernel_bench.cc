@@ -20,6 +20,7 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "engine/backend.h"
+#include "engine/core/program_usage.h"
 #include "nlohmann/json.hpp"
 
 ABSL_FLAG(std::string, device, "cuda", "cuda | cuda:N | cpu");
@@ -58,6 +59,7 @@ struct Projection {
 }  // namespace
 
 int main(int argc, char** argv) {
+  vla::SetProgramUsage("vla-kernel-bench [--device=cuda] [--iters=N] [--json=FILE] [--small]");
   absl::ParseCommandLine(argc, argv);
   const bool small = absl::GetFlag(FLAGS_small);
   const std::string device = absl::GetFlag(FLAGS_device);

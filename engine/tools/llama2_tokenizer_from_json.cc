@@ -9,8 +9,8 @@
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "engine/checkpoint/safetensors_writer.h"
+#include "engine/core/program_usage.h"
 #include "engine/tokenizer/tokenizer.h"
 #include "engine/tools/lib/hf_tokenizer_json.h"
 
@@ -18,7 +18,7 @@ ABSL_FLAG(std::string, in, "", "Hugging Face tokenizer.json");
 ABSL_FLAG(std::string, out, "", "SentencePiece model to write");
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("vla-llama2-tokenizer-from-json --in tokenizer.json --out FILE");
+  vla::SetProgramUsage("vla-llama2-tokenizer-from-json --in tokenizer.json --out FILE");
   absl::ParseCommandLine(argc, argv);
   const std::string in = absl::GetFlag(FLAGS_in), out = absl::GetFlag(FLAGS_out);
   if (in.empty() || out.empty()) {

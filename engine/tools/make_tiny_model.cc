@@ -8,7 +8,7 @@
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
+#include "engine/core/program_usage.h"
 #include "engine/tools/lib/tiny_model.h"
 
 ABSL_FLAG(std::string, out, "", "output directory (created if needed)");
@@ -16,7 +16,7 @@ ABSL_FLAG(uint64_t, seed, 0, "seed of the random weights");
 ABSL_FLAG(int, shards, 1, "number of safetensors shards (>1 also writes the index json)");
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("vla-make-tiny-model --out DIR [--seed N] [--shards K]");
+  vla::SetProgramUsage("vla-make-tiny-model --out DIR [--seed N] [--shards K]");
   absl::ParseCommandLine(argc, argv);
   const std::string out = absl::GetFlag(FLAGS_out);
   if (out.empty()) {
