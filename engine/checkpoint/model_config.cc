@@ -1,6 +1,10 @@
 #include "engine/checkpoint/model_config.h"
 
+#include <cmath>
+#include <cstdint>
 #include <filesystem>
+#include <limits>
+#include <type_traits>
 
 #include "absl/strings/str_cat.h"
 #include "engine/checkpoint/safetensors.h"
@@ -15,13 +19,57 @@ absl::Status ConfigError(const std::string& what) {
   return absl::InvalidArgumentError(absl::StrCat("config.json: ", what));
 }
 
+// Upper bounds on the sizes a config may declare: far above any OpenVLA / Llama checkpoint
+// (openvla-7b: 32 layers, width 4096, MLP 11008, vocab 32064), low enough that a corrupt value
+// fails here instead of exhausting memory while the tensor table is built.
+constexpr int kMaxLayers = 1024;
+constexpr int kMaxWidth = 1 << 16;
+constexpr int kMaxMlp = 1 << 20;
+constexpr int kMaxVocab = 1 << 22;
+constexpr int kMaxPositions = 1 << 20;
+
+// obj[key] as T, `fallback` when absent or null. Numbers are range-checked for T (a JSON
+// integer never wraps, a float key never overflows) and an integer key accepts only integral
+// values.
 template <typename T>
 absl::StatusOr<T> Get(const json& obj, const char* key, T fallback) {
   if (!obj.contains(key) || obj[key].is_null()) return fallback;
-  try {
-    return obj[key].get<T>();
-  } catch (const json::exception& e) {
-    return ConfigError(absl::StrCat("key \"", key, "\" has the wrong type: ", e.what()));
+  const json& v = obj[key];
+  auto wrong = [key](const std::string& what) {
+    return ConfigError(absl::StrCat("key \"", key, "\" ", what));
+  };
+  if constexpr (std::is_same_v<T, bool>) {
+    if (!v.is_boolean()) return wrong("must be true or false");
+    return v.get<bool>();
+  } else if constexpr (std::is_integral_v<T>) {  // int: every integer key here
+    using Limits = std::numeric_limits<T>;
+    if (!v.is_number()) return wrong("must be an integer");
+    if (v.is_number_unsigned()) {
+      if (v.get<uint64_t>() > static_cast<uint64_t>(Limits::max())) return wrong("is out of range");
+      return static_cast<T>(v.get<uint64_t>());
+    }
+    if (v.is_number_integer()) {
+      const int64_t i = v.get<int64_t>();
+      if (i < int64_t{Limits::min()} || i > int64_t{Limits::max()}) return wrong("is out of range");
+      return static_cast<T>(i);
+    }
+    const double d = v.get<double>();  // a float: only an integral value in range
+    if (std::floor(d) != d) return wrong("must be an integer");
+    if (!(d >= double{Limits::min()} && d <= double{Limits::max()})) return wrong("is out of range");
+    return static_cast<T>(d);
+  } else if constexpr (std::is_floating_point_v<T>) {
+    if (!v.is_number()) return wrong("must be a number");
+    const double d = v.get<double>();
+    if (!std::isfinite(d) || std::fabs(d) > static_cast<double>(std::numeric_limits<T>::max())) {
+      return wrong("is out of range");
+    }
+    return static_cast<T>(d);
+  } else {
+    try {
+      return v.get<T>();
+    } catch (const json::exception& e) {
+      return wrong(absl::StrCat("has the wrong type: ", e.what()));
+    }
   }
 }
 
@@ -38,7 +86,8 @@ absl::StatusOr<VisionTowerConfig> ParseTower(const json& j, const std::string& l
   ASSIGN_OR_RETURN(c.taken_block, Get<int>(j, "taken_block", c.depth - 2));
   if (c.embed_dim <= 0 || c.depth <= 0 || c.num_heads <= 0 || c.mlp_hidden <= 0 ||
       c.embed_dim % c.num_heads != 0 || c.num_registers < 0 || c.taken_block < 0 ||
-      c.taken_block >= c.depth) {
+      c.taken_block >= c.depth || c.embed_dim > kMaxWidth || c.depth > kMaxLayers ||
+      c.mlp_hidden > kMaxMlp || c.num_registers > kMaxPositions) {
     return ConfigError(absl::StrCat(label, ": inconsistent tower dimensions"));
   }
   return c;
@@ -181,8 +230,19 @@ absl::StatusOr<OpenVlaConfig> ParseOpenVlaConfig(const std::string& config_json,
   if (t.hidden_size <= 0 || t.num_attention_heads <= 0 || t.hidden_size % t.num_attention_heads ||
       t.head_dim() % 2 || t.num_key_value_heads <= 0 ||
       t.num_attention_heads % t.num_key_value_heads || t.num_hidden_layers <= 0 ||
-      t.intermediate_size <= 0 || t.vocab_size <= c.pad_to_multiple_of) {
+      t.intermediate_size <= 0 || c.pad_to_multiple_of < 0 ||
+      t.vocab_size <= c.pad_to_multiple_of || t.hidden_size > kMaxWidth ||
+      t.num_hidden_layers > kMaxLayers || t.intermediate_size > kMaxMlp ||
+      t.vocab_size > kMaxVocab || t.max_position_embeddings <= 0 ||
+      t.max_position_embeddings > kMaxPositions) {
     return ConfigError("text_config has inconsistent dimensions");
+  }
+  if (c.n_action_bins < 2 || c.n_action_bins > c.action_vocab_size()) {
+    return ConfigError(absl::StrCat("n_action_bins ", c.n_action_bins, " is not in [2, ",
+                                    c.action_vocab_size(), "]"));
+  }
+  if (!(t.rms_norm_eps > 0) || !(t.rope_theta > 0)) {
+    return ConfigError("text_config: rms_norm_eps and rope_theta must be positive");
   }
   if (t.tie_word_embeddings) return ConfigError("tied word embeddings are not supported");
   if (j.contains("norm_stats") && !j["norm_stats"].is_null()) {
