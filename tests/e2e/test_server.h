@@ -115,13 +115,6 @@ class TestServer {
     (void)process_->WaitFor(std::chrono::seconds(10));
   }
 
-  // SIGKILL, as a crash would; then reaps it.
-  void Kill() {
-    if (process_ == nullptr) return;
-    process_->Signal(SIGKILL);
-    (void)process_->WaitFor(std::chrono::seconds(10));
-  }
-
   bool Alive() { return process_ != nullptr && process_->Alive(); }
   const std::string& grpc_address() const { return grpc_address_; }
   const std::string& metrics_address() const { return metrics_address_; }
