@@ -17,6 +17,7 @@ set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
 list(APPEND CMAKE_MODULE_PATH ${CMAKE_SOURCE_DIR}/cmake)
 
 include(VlaDependencies)
+include(VlaSanitizers)  # VLA_SANITIZE, VLA_FUZZ
 
 # The embedded default model: vla-make-tiny-model writes it here; vla-server reads it when
 # --model is not given.

@@ -10,6 +10,7 @@ PACKAGES=(
   libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev libopencv-videoio-dev
   prometheus-cpp-dev
   libgtest-dev libgmock-dev
+  clang libclang-rt-dev llvm  # tests/sanitize, tests/fuzz: sanitizer + libFuzzer runtimes, llvm-symbolizer
   opencv-doc  # examples/data/vtest.avi: the static-camera video of the e2e policy tests
   libsentencepiece-dev sentencepiece
   nlohmann-json3-dev

@@ -6,7 +6,9 @@
 # regenerates the golden files into the build tree, checks that they are byte-identical to the
 # committed ones and runs the golden tests on the regenerated files too. Exits non-zero on any
 # failure. After ctest it also installs the Python client (clients/python/install.sh) and runs its
-# pytest tests against the built vla-server. Every long step is bounded by timeout and announced.
+# pytest tests against the built vla-server, and the sanitizer builds of the tests and the fuzz
+# targets (tests/sanitize/run.sh, tests/fuzz/run.sh). Every long step is bounded by timeout and
+# announced.
 #
 # VLA_REFERENCE=auto (default): skip the regeneration, with a message, only when the Debian
 #   archive or PyPI cannot be reached; =require: fail then instead; =off: skip it.
@@ -22,6 +24,23 @@ step "deploy/build.sh (the container image's build stage runs the same script)"
 BUILD_DIR="$BUILD_DIR" JOBS="$JOBS" deploy/build.sh
 step "ctest"
 (cd "$BUILD_DIR" && timeout 1800 ctest --output-on-failure -j "$JOBS" --timeout 900)
+
+# --- Sanitizers and fuzzing (tests/sanitize/run.sh, tests/fuzz/run.sh) ------------------------
+# CPU-only clang builds (-O1 -g) of just the test targets, in build-asan and build-tsan:
+# ASan + LSan + UBSan over the selection, unit, golden and server tests and the server's e2e
+# suites; the two libFuzzer targets (same build) for VLA_FUZZ_SECONDS each (60) from their
+# committed seeds; TSan over the engine worker's threaded tests (tests/sanitize/run.sh says what
+# runs where and why). Any report fails. VLA_SANITIZERS=on (default) | off.
+if [[ "${VLA_SANITIZERS:-on}" == off ]]; then
+  step "sanitizer and fuzz runs skipped (VLA_SANITIZERS=off)"
+else
+  step "tests/sanitize/run.sh asan build-asan"
+  JOBS="$JOBS" timeout 2400 tests/sanitize/run.sh asan build-asan
+  step "tests/fuzz/run.sh build-asan (${VLA_FUZZ_SECONDS:-60} s per target)"
+  JOBS="$JOBS" timeout 1200 tests/fuzz/run.sh build-asan
+  step "tests/sanitize/run.sh tsan build-tsan"
+  JOBS="$JOBS" timeout 2400 tests/sanitize/run.sh tsan build-tsan
+fi
 
 # --- The Python client (clients/python) against the real vla-server ---------------------------
 # VLA_PYTHON_CLIENT=auto (default): skipped, with a message, only when the Debian archive or PyPI
