@@ -6,7 +6,9 @@
 #
 # Usage: tests/sanitize/run.sh asan|tsan [BUILD_DIR]   (default build-asan / build-tsan)
 #   asan: AddressSanitizer + LeakSanitizer + UBSan over every selection, unit, golden and server
-#         test, and the e2e suites below. Its build also holds the fuzz targets
+#         test but ReuseExactnessTest (bit-for-bit reuse against full recomputes: a third of the
+#         run's CPU alone, while its reuse paths also run in EngineWorkerTest's every-policy
+#         episodes), and the e2e suites below. Its build also holds the fuzz targets
 #         (tests/fuzz/run.sh reuses it).
 #   tsan: ThreadSanitizer over the engine worker's threaded tests (EngineWorker*: the engine
 #         thread, its queue, batching, callbacks and Stop, with client threads calling at once).
@@ -31,12 +33,13 @@ mode=${1:?usage: tests/sanitize/run.sh asan|tsan [BUILD_DIR]}
 dir=${2:-build-$mode}
 jobs=${JOBS:-$(nproc)}
 E2E_SUITES='^(ServerE2eTest|HardeningE2eTest|SecurityE2eTest|SessionMetadataE2eTest)\.'
-# runs: "LABEL_REGEX TEST_REGEX" pairs, one ctest each.
+# runs: "LABEL_REGEX TEST_REGEX [EXCLUDE_REGEX]", one ctest each.
 case $mode in
   asan)
     targets=(vla_selection_tests vla_unit_tests vla_golden_tests vla_server_tests vla_e2e_tests
              vla_tiny_model)
-    runs=("vla_selection_tests|vla_unit_tests|vla_golden_tests|vla_server_tests ." "vla_e2e_tests $E2E_SUITES")
+    runs=("vla_selection_tests|vla_unit_tests|vla_golden_tests|vla_server_tests . ^ReuseExactnessTest\\."
+          "vla_e2e_tests $E2E_SUITES")
     ;;
   tsan)
     targets=(vla_server_tests vla_tiny_model)
@@ -51,9 +54,10 @@ step "build ${targets[*]} in $dir (-j $jobs)"
 timeout "${VLA_SANITIZE_BUILD_TIMEOUT_S:-1800}" cmake --build "$dir" --target "${targets[@]}" -j "$jobs"
 vla_sanitizer_env
 for run in "${runs[@]}"; do
-  read -r labels tests <<<"$run"
-  step "ctest -L '^($labels)\$' -R '$tests' ($mode)"
+  read -r labels tests exclude <<<"$run"
+  step "ctest -L '^($labels)\$' -R '$tests'${exclude:+ -E '$exclude'} ($mode)"
   (cd "$dir" && timeout "${VLA_SANITIZE_TEST_TIMEOUT_S:-1200}" \
-    ctest -L "^($labels)\$" -R "$tests" --output-on-failure -j "$jobs" --timeout 900)
+    ctest -L "^($labels)\$" -R "$tests" ${exclude:+-E "$exclude"} --output-on-failure \
+    -j "$jobs" --timeout 900)
 done
 step "$mode: every test passed"
