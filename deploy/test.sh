@@ -35,11 +35,11 @@ if [[ "${VLA_SANITIZERS:-on}" == off ]]; then
   step "sanitizer and fuzz runs skipped (VLA_SANITIZERS=off)"
 else
   step "tests/sanitize/run.sh asan build-asan"
-  JOBS="$JOBS" timeout 2400 tests/sanitize/run.sh asan build-asan
+  JOBS="$JOBS" timeout 1500 tests/sanitize/run.sh asan build-asan
   step "tests/fuzz/run.sh build-asan (${VLA_FUZZ_SECONDS:-60} s per target)"
-  JOBS="$JOBS" timeout 1200 tests/fuzz/run.sh build-asan
+  JOBS="$JOBS" timeout 600 tests/fuzz/run.sh build-asan
   step "tests/sanitize/run.sh tsan build-tsan"
-  JOBS="$JOBS" timeout 2400 tests/sanitize/run.sh tsan build-tsan
+  JOBS="$JOBS" timeout 1200 tests/sanitize/run.sh tsan build-tsan
 fi
 
 # --- The Python client (clients/python) against the real vla-server ---------------------------
