@@ -266,7 +266,8 @@ absl::StatusOr<OpenVlaConfig> LoadOpenVlaConfig(const std::string& dir) {
   ASSIGN_OR_RETURN(std::string config_text, ReadFile((fs::path(dir) / "config.json").string()));
   std::string stats_text;
   const fs::path stats = fs::path(dir) / "dataset_statistics.json";
-  if (fs::exists(stats)) {
+  std::error_code ec;  // a path that cannot be checked counts as absent
+  if (fs::exists(stats, ec)) {
     ASSIGN_OR_RETURN(stats_text, ReadFile(stats.string()));
   }
   return ParseOpenVlaConfig(config_text, stats_text);

@@ -21,6 +21,13 @@ namespace vla::checkpoint {
 namespace {
 using json = nlohmann::json;
 constexpr uint64_t kMaxHeaderBytes = 100ull << 20;  // the format's own limit is 100 MB
+
+// std::filesystem::exists without its exception (a name too long, a permission denied):
+// anything that cannot be checked counts as absent, and the caller's error names the path.
+bool Exists(const std::filesystem::path& p) {
+  std::error_code ec;
+  return std::filesystem::exists(p, ec);
+}
 }  // namespace
 
 int64_t TensorView::numel() const {
@@ -163,7 +170,7 @@ absl::StatusOr<std::unique_ptr<Checkpoint>> Checkpoint::OpenDir(const std::strin
   const fs::path single_path = fs::path(dir) / "model.safetensors";
   std::vector<std::string> shard_files;
   std::map<std::string, std::string> weight_map;
-  if (fs::exists(index_path)) {
+  if (Exists(index_path)) {
     ASSIGN_OR_RETURN(std::string text, ReadFile(index_path.string()));
     json idx = json::parse(text, nullptr, false);
     if (idx.is_discarded() || !idx.contains("weight_map") || !idx["weight_map"].is_object()) {
@@ -177,21 +184,22 @@ absl::StatusOr<std::unique_ptr<Checkpoint>> Checkpoint::OpenDir(const std::strin
                                                        it.key(), "\"] is not a file name"));
       }
       const std::string f = it.value().get<std::string>();
-      if (f.find('/') != std::string::npos || f == "..") {
+      if (f.empty() || f == "." || f == ".." || f.find('/') != std::string::npos ||
+          f.size() > 255) {  // one file of `dir` (NAME_MAX)
         return absl::InvalidArgumentError(absl::StrCat(index_path.string(), ": bad shard name ", f));
       }
       weight_map[it.key()] = f;
       files.insert(f);
     }
     shard_files.assign(files.begin(), files.end());
-  } else if (fs::exists(single_path)) {
+  } else if (Exists(single_path)) {
     shard_files.push_back("model.safetensors");
   } else {
     return absl::NotFoundError(absl::StrCat("no model.safetensors or model.safetensors.index.json in ",
                                             dir));
   }
   for (const std::string& f : shard_files) {  // every shard must exist before any is parsed
-    if (!fs::exists(fs::path(dir) / f)) {
+    if (!Exists(fs::path(dir) / f)) {
       return absl::NotFoundError(absl::StrCat("checkpoint shard ", f, " listed by the index is missing in ", dir));
     }
   }

@@ -160,10 +160,13 @@ def checkpoint_seeds(model_dir):
 
     return {
         # Inputs that once failed (fixed): a float beyond int, an integer that wrapped to a
-        # valid size, and a layer count that made the tensor table exhaust memory.
+        # valid size, a layer count that made the tensor table exhaust memory...
         "regress_float_dimension": with_text("hidden_size", b"1e300"),
         "regress_wrapping_dimension": with_text("hidden_size", b"4294967424"),
         "regress_huge_layer_count": with_text("num_hidden_layers", b"200000000"),
+        # ...and an index naming a shard longer than a file name may be (the loader threw).
+        "regress_long_shard_name": config + SEP + SEP + json.dumps(
+            {"weight_map": {"a.weight": "model-" + "X" * 300 + ".safetensors"}}).encode(),
         "config_and_stats": config + SEP + stats,
         "config_only": config,
         "single_file": config + SEP + stats + SEP + SEP + b"model.safetensors\n" + single,
