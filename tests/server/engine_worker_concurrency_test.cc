@@ -13,7 +13,6 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
-#include "clients/synthetic_episode.h"
 #include "engine/backend.h"
 #include "engine/openvla/pipeline.h"
 #include "server/engine_worker.h"
@@ -21,12 +20,14 @@
 namespace vla::server {
 namespace {
 
+// A 224x224 frame whose bright square moves with `step` (so reuse has something to decide).
 openvla::RgbImage Frame(int step) {
-  const cv::Mat m = clients::SyntheticFrame(step, 224, 224);
-  openvla::RgbImage im;
-  im.width = m.cols;
-  im.height = m.rows;
-  im.pixels.assign(m.data, m.data + m.total() * 3);
+  openvla::RgbImage im{224, 224, std::vector<uint8_t>(224 * 224 * 3, 90)};
+  for (int y = 80; y < 120; ++y) {
+    for (int x = 40 + 4 * step; x < 80 + 4 * step && x < 224; ++x) {
+      for (int c = 0; c < 3; ++c) im.pixels[(y * 224 + x) * 3 + c] = 230;
+    }
+  }
   return im;
 }
 
@@ -42,14 +43,12 @@ absl::StatusOr<T> Call(const std::function<void(EngineWorker::Callback<T>)>& sub
 class EngineWorkerConcurrencyTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    openvla::PipelineOptions o;
-    o.model_dir = VLA_DEFAULT_MODEL_DIR;
-    o.kv_budget_bytes = 1LL << 30;
-    auto p = openvla::Pipeline::Create(o, MakeCpuBackend());
-    ASSERT_TRUE(p.ok()) << p.status() << " (build the vla_tiny_model target)";
-    WorkerOptions w;
-    w.max_batch = 4;
-    worker_ = std::make_unique<EngineWorker>(w, std::move(*p), nullptr);
+    auto pipeline = openvla::Pipeline::Create(
+        openvla::PipelineOptions{.model_dir = VLA_DEFAULT_MODEL_DIR, .kv_budget_bytes = 1LL << 30},
+        MakeCpuBackend());
+    ASSERT_TRUE(pipeline.ok()) << pipeline.status() << " (build the vla_tiny_model target)";
+    worker_ = std::make_unique<EngineWorker>(WorkerOptions{.max_batch = 4}, std::move(*pipeline),
+                                             nullptr);
     worker_->Start();
   }
 
