@@ -2,6 +2,7 @@
 // timestep, a step that fails in selection and a step the engine fails leave no stale state
 // behind, and every policy runs whole episodes.
 #include "server/engine_worker.h"
+#include "tests/server/synthetic_rgb_frame.h"
 
 #include <gtest/gtest.h>
 
@@ -21,14 +22,7 @@ using selection::PolicyKind;
 
 constexpr char kInstruction[] = "pick up the black bowl and place it on the plate";
 
-openvla::RgbImage Frame(int step, int side = 224) {
-  const cv::Mat m = clients::SyntheticFrame(step, side, side);
-  openvla::RgbImage im;
-  im.width = m.cols;
-  im.height = m.rows;
-  im.pixels.assign(m.data, m.data + m.total() * 3);
-  return im;
-}
+using test::SyntheticRgbFrame;
 
 template <typename T>
 struct Pending {
@@ -99,24 +93,24 @@ TEST_F(EngineWorkerTest, RetryAndSelectionFailureLeaveTheSessionAsItWas) {
   // B: the reference episode, straight through.
   std::vector<StepReply> ref;
   for (int t = 0; t < 4; ++t) {
-    absl::StatusOr<StepReply> r = Step(kB, t, Frame(t));
+    absl::StatusOr<StepReply> r = Step(kB, t, SyntheticRgbFrame(t));
     ASSERT_TRUE(r.ok()) << r.status();
     ref.push_back(*r);
   }
   EXPECT_GT(ref[2].reused, 0);
   // A: t = 1 retried with another frame; t = 2 first sent with a frame the selection rejects.
-  ASSERT_TRUE(Step(kA, 0, Frame(0)).ok());
-  absl::StatusOr<StepReply> a1 = Step(kA, 1, Frame(1));
+  ASSERT_TRUE(Step(kA, 0, SyntheticRgbFrame(0)).ok());
+  absl::StatusOr<StepReply> a1 = Step(kA, 1, SyntheticRgbFrame(1));
   ASSERT_TRUE(a1.ok());
-  absl::StatusOr<StepReply> retry = Step(kA, 1, Frame(40));
+  absl::StatusOr<StepReply> retry = Step(kA, 1, SyntheticRgbFrame(40));
   ASSERT_TRUE(retry.ok());
   ExpectSameStep(*retry, *a1);
-  absl::StatusOr<StepReply> bad = Step(kA, 2, Frame(2, 112));
+  absl::StatusOr<StepReply> bad = Step(kA, 2, SyntheticRgbFrame(2, 112));
   EXPECT_FALSE(bad.ok());
   EXPECT_NE(std::string(bad.status().message()).find("selection failed"), std::string::npos)
       << bad.status();
   for (int t = 2; t < 4; ++t) {
-    absl::StatusOr<StepReply> r = Step(kA, t, Frame(t));
+    absl::StatusOr<StepReply> r = Step(kA, t, SyntheticRgbFrame(t));
     ASSERT_TRUE(r.ok()) << r.status();
     SCOPED_TRACE("t=" + std::to_string(t));
     ExpectSameStep(*r, ref[t]);
@@ -129,11 +123,11 @@ TEST_F(EngineWorkerTest, AStepTheEngineFailedIsFollowedByAFullStep) {
   // whole batch fails, A's step 2 with it, after the engine may have written A's cache.
   Pending<StartReply> started;
   worker_->SubmitStart(Config(PolicyKind::kInfoEntropy, kA), started.Callback());
-  auto a0 = Submit(kA, 0, Frame(0));
-  auto a1 = Submit(kA, 1, Frame(1));
-  auto a2 = Submit(kA, 2, Frame(2));
+  auto a0 = Submit(kA, 0, SyntheticRgbFrame(0));
+  auto a1 = Submit(kA, 1, SyntheticRgbFrame(1));
+  auto a2 = Submit(kA, 2, SyntheticRgbFrame(2));
   Pending<StepReply> predict;
-  worker_->SubmitPredict(kInstruction, "bridge_orig", Frame(2, 112), 0.0,
+  worker_->SubmitPredict(kInstruction, "bridge_orig", SyntheticRgbFrame(2, 112), 0.0,
                          EngineWorker::Clock::now(), predict.Callback());
   worker_->Start();
   ASSERT_TRUE(started.Get().ok());
@@ -146,18 +140,18 @@ TEST_F(EngineWorkerTest, AStepTheEngineFailedIsFollowedByAFullStep) {
   ASSERT_FALSE(failed.ok()) << "A's step 2 was expected to share the failing batch";
 
   // Step 2 again: a full prefill, the same tokens as a stateless Predict of that frame.
-  absl::StatusOr<StepReply> r2 = Step(kA, 2, Frame(2));
+  absl::StatusOr<StepReply> r2 = Step(kA, 2, SyntheticRgbFrame(2));
   ASSERT_TRUE(r2.ok()) << r2.status();
   EXPECT_EQ(r2->reused, 0);
   EXPECT_EQ(r2->prefill_flops, r2->full_prefill_flops);
   Pending<StepReply> full;
-  worker_->SubmitPredict(kInstruction, "bridge_orig", Frame(2), 0.0, EngineWorker::Clock::now(),
+  worker_->SubmitPredict(kInstruction, "bridge_orig", SyntheticRgbFrame(2), 0.0, EngineWorker::Clock::now(),
                          full.Callback());
   absl::StatusOr<StepReply> f = full.Get();
   ASSERT_TRUE(f.ok());
   EXPECT_EQ(r2->tokens, f->tokens);
   // And reuse resumes.
-  absl::StatusOr<StepReply> r3 = Step(kA, 3, Frame(3));
+  absl::StatusOr<StepReply> r3 = Step(kA, 3, SyntheticRgbFrame(3));
   ASSERT_TRUE(r3.ok());
   EXPECT_GT(r3->reused, 0);
 }
@@ -170,7 +164,7 @@ TEST_F(EngineWorkerTest, EveryPolicyRunsAWholeEpisode) {
     const std::string id = std::string(31, 'c') + static_cast<char>('0' + i++);
     Start(Config(k, id));
     for (int t = 0; t < 4; ++t) {
-      absl::StatusOr<StepReply> r = Step(id, t, Frame(t));
+      absl::StatusOr<StepReply> r = Step(id, t, SyntheticRgbFrame(t));
       ASSERT_TRUE(r.ok()) << "t=" << t << ": " << r.status();
       EXPECT_EQ(r->reused + r->recomputed, 256);
       // In-step pruning (FastV, SparseVLM) drops tokens from step 0 on.

@@ -21,6 +21,7 @@
 #include "engine/openvla/pipeline.h"
 #include "selection/policy.h"
 #include "server/step_planner.h"
+#include "tests/server/synthetic_rgb_frame.h"
 
 namespace vla::server {
 namespace {
@@ -30,14 +31,7 @@ using selection::PolicyKind;
 constexpr char kInstruction[] = "pick up the black bowl and place it on the plate";
 constexpr int kVisual = openvla::kNumVisualTokens;
 
-openvla::RgbImage Frame(int step) {
-  const cv::Mat m = clients::SyntheticFrame(step);
-  openvla::RgbImage im;
-  im.width = m.cols;
-  im.height = m.rows;
-  im.pixels.assign(m.data, m.data + m.total() * 3);
-  return im;
-}
+using test::SyntheticRgbFrame;
 
 class InStepPruningTest : public ::testing::Test {
  protected:
@@ -113,7 +107,7 @@ class InStepPruningTest : public ::testing::Test {
 openvla::Pipeline* InStepPruningTest::pipe_ = nullptr;
 
 TEST_F(InStepPruningTest, FastVDropsTheTokensLayerKMinus1RanksLowestInTheSameStep) {
-  const openvla::RgbImage frame = Frame(3);
+  const openvla::RgbImage frame = SyntheticRgbFrame(3);
   auto s = NewSession();
   openvla::StepResult r;
   const StepPlan plan = RunInStep(PolicyKind::kFastV, s.get(), frame, &r);
@@ -166,11 +160,11 @@ TEST_F(InStepPruningTest, FastVDropsTheTokensLayerKMinus1RanksLowestInTheSameSte
 TEST_F(InStepPruningTest, EqualsTheSameDropsGivenUpFrontAlsoInTheDecodePasses) {
   for (PolicyKind kind : {PolicyKind::kFastV, PolicyKind::kSparseVlm}) {
     SCOPED_TRACE(std::string(selection::PolicyName(kind)));
-    const openvla::RgbImage frame = Frame(5);
+    const openvla::RgbImage frame = SyntheticRgbFrame(5);
     // The in-step session first runs another frame in full, so the cache rows of the tokens
     // dropped later hold stale K/V that a decode pass seeing them would read.
     auto s = NewSession();
-    RunStep(s.get(), Frame(0), nullptr, nullptr, nullptr);
+    RunStep(s.get(), SyntheticRgbFrame(0), nullptr, nullptr, nullptr);
     openvla::StepResult r;
     const StepPlan plan = RunInStep(kind, s.get(), frame, &r);
     ASSERT_GT(plan.reuse.NumAffected(), 0);
@@ -193,7 +187,7 @@ TEST_F(InStepPruningTest, EqualsTheSameDropsGivenUpFrontAlsoInTheDecodePasses) {
 }
 
 TEST_F(InStepPruningTest, SparseVlmRatersComeFromThisStepsEmbeddings) {
-  const openvla::RgbImage frame = Frame(2);
+  const openvla::RgbImage frame = SyntheticRgbFrame(2);
   auto s = NewSession();
   openvla::StepResult r;
   const StepPlan plan = RunInStep(PolicyKind::kSparseVlm, s.get(), frame, &r);
@@ -211,7 +205,7 @@ TEST_F(InStepPruningTest, SparseVlmRatersComeFromThisStepsEmbeddings) {
 }
 
 TEST_F(InStepPruningTest, AHookChangingTheLayersAlreadyComputedIsAnError) {
-  const openvla::RgbImage frame = Frame(1);
+  const openvla::RgbImage frame = SyntheticRgbFrame(1);
   auto s = NewSession();
   openvla::ReusePlan plan;
   openvla::InStepPruning hook;

@@ -23,6 +23,7 @@
 #include "selection/flops.h"
 #include "selection/policy.h"
 #include "server/step_planner.h"
+#include "tests/server/synthetic_rgb_frame.h"
 
 namespace vla::server {
 namespace {
@@ -32,14 +33,7 @@ using selection::PolicyKind;
 constexpr char kInstruction[] = "pick up the black bowl and place it on the plate";
 constexpr int kVisual = openvla::kNumVisualTokens;
 
-openvla::RgbImage Frame(int step) {
-  const cv::Mat m = clients::SyntheticFrame(step);
-  openvla::RgbImage im;
-  im.width = m.cols;
-  im.height = m.rows;
-  im.pixels.assign(m.data, m.data + m.total() * 3);
-  return im;
-}
+using test::SyntheticRgbFrame;
 
 // max |a - b| / max |b|.
 double RelDiff(const std::vector<float>& a, const std::vector<float>& b) {
@@ -174,7 +168,7 @@ TEST_F(ReuseExactnessTest, ReuseOffIsAFullRecomputeBitForBit) {
   std::vector<openvla::RgbImage> frames;
   std::vector<openvla::StepResult> full;
   for (int t = 0; t < 4; ++t) {
-    frames.push_back(Frame(t));
+    frames.push_back(SyntheticRgbFrame(t));
     full.push_back(FullRecompute(frames.back()));
   }
   std::vector<EpisodeConfig> configs = {Config(PolicyKind::kNone)};
@@ -197,7 +191,7 @@ TEST_F(ReuseExactnessTest, ReuseOffIsAFullRecomputeBitForBit) {
 }
 
 TEST_F(ReuseExactnessTest, IdenticalFramesWithReuseMatchAFullRecompute) {
-  const openvla::RgbImage frame = Frame(5);
+  const openvla::RgbImage frame = SyntheticRgbFrame(5);
   const openvla::StepResult full = FullRecompute(frame);
   for (PolicyKind k : kReusePolicies) {
     SCOPED_TRACE(std::string(selection::PolicyName(k)));
@@ -238,7 +232,7 @@ TEST_F(ReuseExactnessTest, ReusedKeysAndValuesAreThoseTheirStepComputedAlsoAfter
           ASSERT_TRUE(pipe_->model().backend()->Upload(garbage, kv.k(l).RowSlice(0, n)).ok());
         }
       }
-      const openvla::RgbImage frame = Frame(frame_index++);
+      const openvla::RgbImage frame = SyntheticRgbFrame(frame_index++);
       const Step s = e.Run(frame);
       const selection::TokenPlan& plan = s.plan.plan;
       if (t == 0 || t == 4) {
@@ -285,7 +279,7 @@ TEST_F(ReuseExactnessTest, ReportedFlopsAndRowsAreThoseOfThePlan) {
     const int n = e.session().prompt_length;
     int skipped_steps = 0;
     for (int t = 0; t < 4; ++t) {
-      const Step s = e.Run(Frame(t));
+      const Step s = e.Run(SyntheticRgbFrame(t));
       absl::StatusOr<std::vector<selection::LayerTokens>> work =
           selection::TokensPerLayer(s.plan.plan, n, cfg.num_hidden_layers);
       ASSERT_TRUE(work.ok()) << work.status();
