@@ -8,6 +8,7 @@
 // parse disagrees with protobuf's own parser: it must accept exactly what protobuf accepts, plus
 // messages whose only fault is a string that is not UTF-8.
 #include <google/protobuf/stubs/logging.h>
+#include <google/protobuf/util/field_comparator.h>
 #include <google/protobuf/util/message_differencer.h>
 #include <grpcpp/grpcpp.h>
 
@@ -29,6 +30,16 @@ void Check(bool condition, const char* what) {
   }
 }
 
+// Field-by-field equality where a NaN equals a NaN (a double field may carry one: the service
+// refuses it, but both parsers must keep it); MessageDifferencer::Equals says NaN != NaN.
+bool SameMessage(const google::protobuf::Message& a, const google::protobuf::Message& b) {
+  google::protobuf::util::DefaultFieldComparator comparator;
+  comparator.set_treat_nan_as_equal(true);
+  google::protobuf::util::MessageDifferencer differencer;
+  differencer.set_field_comparator(&comparator);
+  return differencer.Compare(a, b);
+}
+
 // Parses `wire` the way the server does, checking the lenient parse against protobuf's own
 // parser. Returns whether the server would hand the request to the service.
 template <typename T>
@@ -38,8 +49,7 @@ bool ParseLikeTheServer(const std::string& wire, T* msg) {
   const bool lenient_ok = pb::ParseKeepingInvalidUtf8(wire, &lenient);
   if (strict_ok) {
     Check(lenient_ok, "the lenient parse refused a message protobuf parses");
-    Check(google::protobuf::util::MessageDifferencer::Equals(strict, lenient),
-          "the lenient parse differs from protobuf's");
+    Check(SameMessage(strict, lenient), "the lenient parse differs from protobuf's");
     Check(pb::FindInvalidUtf8(strict).empty(), "FindInvalidUtf8 refuses a string protobuf accepts");
   } else if (lenient_ok) {
     Check(!pb::FindInvalidUtf8(lenient).empty(),

@@ -8,6 +8,9 @@
 #
 # Usage: tests/fuzz/run.sh [BUILD_DIR]   (default build-asan)
 # VLA_FUZZ_SECONDS: time per target (default 60). JOBS: build parallelism (default: nproc).
+# VLA_FUZZ_SEED: libFuzzer's -seed (default 1, so CI's run is the same input sequence each time:
+# a run here of that seed for at least as long covers CI's, which is then reproducible; 0 = a
+# random seed each run, for exploring).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 source tests/sanitize/lib.sh
@@ -15,6 +18,7 @@ step() { echo "== fuzz [$(date -u +%H:%M:%S)]: $*"; }
 
 dir=${1:-build-asan}
 seconds=${VLA_FUZZ_SECONDS:-60}
+seed=${VLA_FUZZ_SEED:-1}
 jobs=${JOBS:-$(nproc)}
 targets=(request_fuzzer checkpoint_fuzzer)
 
@@ -30,10 +34,10 @@ for t in "${targets[@]}"; do
   work="$dir/fuzz/$t"
   rm -rf "$work"
   mkdir -p "$work/corpus" "$work/artifacts"
-  step "$t: ${seconds} s from $seeds ($(ls "$seeds" | wc -l) seeds)"
+  step "$t: ${seconds} s from $seeds ($(ls "$seeds" | wc -l) seeds), -seed=$seed"
   rc=0
   # The log also holds the decoders' warnings on corrupt input (libpng, libjpeg).
-  timeout $((seconds + 300)) "$dir/bin/$t" -max_total_time="$seconds" -timeout=10 \
+  timeout $((seconds + 300)) "$dir/bin/$t" -max_total_time="$seconds" -seed="$seed" -timeout=10 \
     -rss_limit_mb=2048 -print_final_stats=1 \
     -artifact_prefix="$work/artifacts/" "$work/corpus" "$seeds" >"$work/log" 2>&1 || rc=$?
   grep -E '^(Done [0-9]+ runs|stat::number_of_executed_units|stat::new_units_added|stat::peak_rss_mb)' \
@@ -49,4 +53,4 @@ if [[ ${#failed[@]} -gt 0 ]]; then
   echo "fuzz: failed: ${failed[*]}"
   exit 1
 fi
-step "every fuzz target ran ${seconds} s without a finding"
+step "every fuzz target ran ${seconds} s (-seed=$seed) without a finding"
