@@ -152,6 +152,13 @@ struct CudaBackendOptions {
   // Graph scopes (Backend::BeginGraph) captured as CUDA graphs, at most this many kept (LRU);
   // 0 turns them off (every scope returns false).
   int max_graphs = 32;
+  // DecodeAttention split over keys across blocks (flash-decoding: ≈ 2 blocks per SM at any
+  // batch, merged by a second kernel) instead of one block per (row, head). Off by default until
+  // the op tests (tests/ops/decode_attention_test.cc runs both) have passed on a GPU.
+  bool split_decode_attention = false;
+  // Attention (prefill, towers) with keys streamed through shared memory once per tile of 16
+  // query rows instead of the per-row kernel; same default and test (attention_test.cc).
+  bool tiled_attention = false;
 };
 absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index,
                                                         const CudaBackendOptions& options = {});

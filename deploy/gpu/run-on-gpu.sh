@@ -11,6 +11,9 @@
 #   golden  vla_golden_tests (the golden cases, on CUDA where the tests do so)
 #   bench   vla-bench --device=cuda at batch 1, 8, 16, 32, with and without reuse (InfoEntropy)
 #   bench_eager  the same at batch 1 and 8 without CUDA graphs (--cuda_graphs=false)
+#   bench_attention  batch 1, 8 and 32 with the second attention kernels: decode split over keys
+#                and tiled prefill/tower attention (--cuda_split_decode_attention
+#                --cuda_tiled_attention; off by default until the op tests pass on a GPU)
 #   anchor  python3 tests/bench/torch_anchor.py (timm + transformers, dynamic and static cache)
 #   episode vla-server --device=cuda on the embedded tiny model + vla-client episode --json
 #   sanitizer  compute-sanitizer (memcheck) on vla_ops_tests, then on vla_golden_tests if time
@@ -204,28 +207,38 @@ bench_with_fallback() {
 }
 export -f bench bench_with_fallback
 run_step bench 170 bench_with_fallback
-# The same passes with every op launched (no CUDA graphs), batch 1 and 8, merged into bench.json
-# as "eager_comparison" (the files that come back are limited to 8).
-bench_eager() {
-  vrun "$BIN/vla-bench" --device=cuda --batch=1,8 --steps="$BENCH_STEPS" --warmup=3 --reuse=none \
-    --decode=greedy --cuda_graphs=false --json="$WORK/bench_eager.json" || return $?
-  python3 - "$OUT/bench.json" "$WORK/bench_eager.json" <<'PY'
+# A variant of the greedy full-recompute passes, merged into bench.json under KEY (the files that
+# come back are limited to 8): bench_variant KEY BATCHES FLAG...
+bench_variant() {
+  local key=$1 batches=$2
+  shift 2
+  vrun "$BIN/vla-bench" --device=cuda --batch="$batches" --steps="$BENCH_STEPS" --warmup=3 \
+    --reuse=none --decode=greedy "$@" --json="$WORK/$key.json" || return $?
+  python3 - "$OUT/bench.json" "$WORK/$key.json" "$key" <<'PY'
 import json, sys
-main_path, eager_path = sys.argv[1], sys.argv[2]
-eager = json.load(open(eager_path))
+main_path, variant_path, key = sys.argv[1], sys.argv[2], sys.argv[3]
+variant = json.load(open(variant_path))
 try:
     main = json.load(open(main_path))
 except (OSError, ValueError):
     main = {"note": "the main bench wrote no JSON"}
-main["eager_comparison"] = eager
+main[key] = variant
 json.dump(main, open(main_path, "w"), indent=1)
-for r in eager.get("runs", []):
-    print("eager", r.get("batch"), r.get("reuse"), r.get("decode"), "step p50 ms",
+for r in variant.get("runs", []):
+    print(key, r.get("batch"), r.get("reuse"), r.get("decode"), "step p50 ms",
           r.get("step_ms", {}).get("p50"))
 PY
 }
-export -f bench_eager
+# The same passes with every op launched (no CUDA graphs), batch 1 and 8: "eager_comparison".
+bench_eager() { bench_variant eager_comparison 1,8 --cuda_graphs=false; }
+# The second attention kernels, batch 1, 8 and 32: "attention_kernels_comparison".
+bench_attention() {
+  bench_variant attention_kernels_comparison 1,8,32 --cuda_split_decode_attention \
+    --cuda_tiled_attention
+}
+export -f bench_variant bench_eager bench_attention
 run_step bench_eager 90 bench_eager
+run_step bench_attention 90 bench_attention
 anchor() {  # anchor BUDGET_S: configurations not started within it are skipped
   PYTHONUNBUFFERED=1 python3 tests/bench/torch_anchor.py --json "$OUT/torch_anchor.json" \
     --batch "$ANCHOR_BATCHES" --modes dynamic,static --steps 5 --warmup 2 --static-warmup 3 \

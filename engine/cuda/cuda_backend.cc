@@ -80,6 +80,7 @@ class CudaBackend final : public Backend {
     if (host_ring_ != nullptr) cudaFreeHost(host_ring_);
     if (dev_ring_ != nullptr) cudaFree(dev_ring_);
     if (workspace_ != nullptr) cudaFree(workspace_);
+    if (decode_partials_ != nullptr) cudaFree(decode_partials_);
   }
 
   Device device() const override { return Device::kCuda; }
@@ -324,6 +325,10 @@ class CudaBackend final : public Backend {
     a.v = v.data();
     a.sv = v.stride();
     if (!Launching()) return;
+    if (options_.tiled_attention && cuda::AttentionTiledSupports(a, out.data(), out.stride())) {
+      Note(cuda::AttentionTiled(a, out.data(), out.stride(), ctx_->stream), "Attention (tiled)");
+      return;
+    }
     Note(cuda::Attention(a, out.data(), out.stride(), ctx_->stream), "Attention");
   }
 
@@ -360,6 +365,21 @@ class CudaBackend final : public Backend {
         Stage(slots.data(), slots.size() * sizeof(cuda::DecodeSlot)));
     if (d == nullptr) return;
     if (!Launching()) return;
+    if (options_.split_decode_attention && s.head_dim % 2 == 0) {
+      // The split count depends on B and the heads alone, so a graph keyed by the pass's
+      // structure replays the same grid at every position.
+      int splits = cuda::DecodeAttentionSplits(static_cast<int>(B), s.num_heads, sm_count_);
+      if (cuda::DecodeAttentionPartialFloats(static_cast<int>(B), s.num_heads, s.head_dim, splits) >
+          decode_partials_floats_) {
+        splits = 1;
+      }
+      Note(cuda::DecodeAttentionSplit(q.data(), q.stride(), k_new.data(), k_new.stride(),
+                                      v_new.data(), v_new.stride(), d, static_cast<int>(B),
+                                      s.num_heads, s.num_kv_heads, s.head_dim, s.scale, splits,
+                                      decode_partials_, out.data(), out.stride(), ctx_->stream),
+           "DecodeAttention (split over keys)");
+      return;
+    }
     Note(cuda::DecodeAttention(q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(),
                                v_new.stride(), d, static_cast<int>(B), s.num_heads,
                                s.num_kv_heads, s.head_dim, s.scale, out.data(), out.stride(),
@@ -464,6 +484,13 @@ class CudaBackend final : public Backend {
                                                   kRingBytes, cudaHostAllocDefault)));
     RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMalloc(reinterpret_cast<void**>(&dev_ring_), kRingBytes)));
     RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMalloc(&workspace_, kWorkspaceBytes)));
+    sm_count_ = prop.multiProcessorCount;
+    if (options_.split_decode_attention) {
+      // Splits > 1 only while rows·heads < 2·SMs, so rows·heads·splits < 4·SMs (kernels.h).
+      decode_partials_floats_ = int64_t{4} * sm_count_ * (cuda::kMaxHeadDim + 2);
+      RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMalloc(reinterpret_cast<void**>(&decode_partials_),
+                                                 decode_partials_floats_ * sizeof(float))));
+    }
     if (cublasLtCreate(&lt_) != CUBLAS_STATUS_SUCCESS) {
       return absl::InternalError("cublasLtCreate failed");
     }
@@ -692,6 +719,11 @@ class CudaBackend final : public Backend {
   std::string name_;
   cublasLtHandle_t lt_ = nullptr;
   void* workspace_ = nullptr;
+  int sm_count_ = 0;
+  // CudaBackendOptions::split_decode_attention: the splits' partials (one pass at a time: the
+  // stream orders every DecodeAttention's write before the next one's read).
+  float* decode_partials_ = nullptr;
+  int64_t decode_partials_floats_ = 0;
   uint8_t* host_ring_ = nullptr;
   uint8_t* dev_ring_ = nullptr;
   size_t ring_pos_ = 0;

@@ -71,6 +71,12 @@ struct AttentionArgs {
 };
 // out [num_q, H*hd] (stride so) = softmax(q kᵀ · scale, masked) v.
 cudaError_t Attention(const AttentionArgs& a, void* out, int64_t so, cudaStream_t stream);
+// The same attention with the keys streamed through shared memory in tiles, once per tile of 16
+// query rows (the per-row kernel reads every key row once per query). AttentionTiledSupports:
+// head_dim even, every stride even, q/k/v/out 4-byte aligned; otherwise the caller uses
+// Attention.
+bool AttentionTiledSupports(const AttentionArgs& a, const void* out, int64_t so);
+cudaError_t AttentionTiled(const AttentionArgs& a, void* out, int64_t so, cudaStream_t stream);
 // One decode step of several sessions, each with its own cache (device pointers).
 struct DecodeSlot {
   void* k = nullptr;  // cache rows [capacity, Hkv*hd], stride sk
@@ -88,6 +94,20 @@ cudaError_t DecodeAttention(const void* q, int64_t sq, const void* k_new, int64_
                             const void* v_new, int64_t sv_new, const DecodeSlot* slots,
                             int num_sessions, int num_heads, int num_kv_heads, int head_dim,
                             float scale, void* out, int64_t so, cudaStream_t stream);
+// DecodeAttention split over keys (flash-decoding): each (row, head) is `splits` blocks over
+// consecutive key ranges, merged by a second kernel through `partials` (device f32, at least
+// DecodeAttentionPartialFloats(...) of them; unused and may be null when splits == 1). Same
+// contract as DecodeAttention; head_dim must be even. The grid depends only on the row count and
+// `splits`, never on the positions, so a captured graph replays it at any position.
+inline constexpr int kMaxDecodeSplits = 16;
+// Splits that give ≈ 2 blocks per SM: ⌈2·sm_count / (rows·heads)⌉ in [1, kMaxDecodeSplits].
+int DecodeAttentionSplits(int rows, int num_heads, int sm_count);
+int64_t DecodeAttentionPartialFloats(int rows, int num_heads, int head_dim, int splits);
+cudaError_t DecodeAttentionSplit(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
+                                 const void* v_new, int64_t sv_new, const DecodeSlot* slots,
+                                 int num_sessions, int num_heads, int num_kv_heads, int head_dim,
+                                 float scale, int splits, float* partials, void* out, int64_t so,
+                                 cudaStream_t stream);
 // probs [num_q * H, num_k] (stride sp): row i*H + h = the softmax of query i, head h; masked and
 // causally hidden keys get 0.
 cudaError_t AttentionProbs(const AttentionArgs& a, void* probs, int64_t sp, cudaStream_t stream);

@@ -96,6 +96,12 @@ ABSL_FLAG(int, hold_sessions, 0,
           "after the runs, allocate this many sessions' KV caches at once and report how many fit");
 ABSL_FLAG(bool, cuda_graphs, true,
           "capture the decode passes as CUDA graphs (false: every op launched; for comparison)");
+ABSL_FLAG(bool, cuda_split_decode_attention, false,
+          "decode attention split over keys across blocks (CudaBackendOptions::"
+          "split_decode_attention) instead of one block per (row, head)");
+ABSL_FLAG(bool, cuda_tiled_attention, false,
+          "prefill and tower attention through the tiled kernel (CudaBackendOptions::"
+          "tiled_attention) instead of one block per (query row, head)");
 ABSL_FLAG(bool, tiny, false, "the tiny model's shapes instead of OpenVLA-7B (CPU smoke runs)");
 ABSL_FLAG(std::string, json, "", "write the results as JSON to this path");
 ABSL_FLAG(uint64_t, seed, 1, "seed of the random weights");
@@ -774,6 +780,8 @@ int Main(int argc, char** argv) {
     }
     CudaBackendOptions options;
     if (!absl::GetFlag(FLAGS_cuda_graphs)) options.max_graphs = 0;
+    options.split_decode_attention = absl::GetFlag(FLAGS_cuda_split_decode_attention);
+    options.tiled_attention = absl::GetFlag(FLAGS_cuda_tiled_attention);
     auto b = MakeCudaBackend(device_index, options);
     if (!b.ok()) {
       std::cerr << "vla-bench: " << b.status() << "\n";
@@ -843,6 +851,9 @@ int Main(int argc, char** argv) {
       {"device", device},
       {"backend", backend->name()},
       {"cuda_graphs", device != "cpu" && absl::GetFlag(FLAGS_cuda_graphs)},
+      {"cuda_split_decode_attention",
+       device != "cpu" && absl::GetFlag(FLAGS_cuda_split_decode_attention)},
+      {"cuda_tiled_attention", device != "cpu" && absl::GetFlag(FLAGS_cuda_tiled_attention)},
       {"card", card},
       {"model", absl::GetFlag(FLAGS_tiny) ? "tiny (engine/tools/lib/tiny_model.h), random weights"
                                           : "OpenVLA-7B shapes, random weights on the backend"},

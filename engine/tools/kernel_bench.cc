@@ -65,12 +65,16 @@ int main(int argc, char** argv) {
   const std::string device = absl::GetFlag(FLAGS_device);
   auto fast = vla::MakeBackendFromSpec(device);
   if (!fast.ok()) return Fail(fast.status());
-  std::unique_ptr<Backend> cublas_only;
+  std::unique_ptr<Backend> cublas_only, split_decode;  // split_decode: tiled attention too
   if (device.rfind("cuda", 0) == 0) {
     const int index = device.size() > 5 ? std::atoi(device.c_str() + 5) : 0;
     auto b = vla::MakeCudaBackend(index, vla::CudaBackendOptions{.skinny_gemv = false});
     if (!b.ok()) return Fail(b.status());
     cublas_only = std::move(*b);
+    auto s = vla::MakeCudaBackend(
+        index, vla::CudaBackendOptions{.split_decode_attention = true, .tiled_attention = true});
+    if (!s.ok()) return Fail(s.status());
+    split_decode = std::move(*s);
   }
   Backend& be = **fast;
   nlohmann::json out;
@@ -132,39 +136,51 @@ int main(int argc, char** argv) {
     }
   }
 
-  // Attention: decode over B caches of 298 positions, and one prefill.
+  // Attention: decode over B caches of 298 positions (both decode kernels: one block per
+  // (row, head), and split over keys), and one prefill (per-row and tiled kernels).
   {
     const int heads = small ? 4 : 32, hd = small ? 32 : 128, cap = 298, pos = 297;
     const vla::AttentionShape shape{heads, heads, hd, 1.0f / std::sqrt(float(hd)), true};
-    for (int sessions : {1, 8, 32}) {
-      std::vector<Tensor> ks, vs;
-      std::vector<vla::DecodeSession> ds;
-      for (int s = 0; s < sessions; ++s) {
-        auto k = be.Alloc(cap, heads * hd), v = be.Alloc(cap, heads * hd);
-        if (!k.ok() || !v.ok()) return Fail(absl::InternalError("alloc failed"));
-        ds.push_back({*k, *v, pos, {}});
+    for (Backend* db : {&be, split_decode.get()}) {
+      if (db == nullptr) continue;
+      const char* kernel = db == &be ? "per_head" : "split_keys";
+      for (int sessions : {1, 8, 32}) {
+        std::vector<vla::DecodeSession> ds;
+        for (int s = 0; s < sessions; ++s) {
+          auto k = db->Alloc(cap, heads * hd), v = db->Alloc(cap, heads * hd);
+          if (!k.ok() || !v.ok()) return Fail(absl::InternalError("alloc failed"));
+          ds.push_back({*k, *v, pos, {}});
+        }
+        auto q = db->Alloc(sessions, heads * hd), kn = db->Alloc(sessions, heads * hd),
+             vn = db->Alloc(sessions, heads * hd), o = db->Alloc(sessions, heads * hd);
+        if (!q.ok() || !kn.ok() || !vn.ok() || !o.ok()) return Fail(absl::InternalError("alloc"));
+        const double t = TimeIt(*db, [&] { db->DecodeAttention(*q, *kn, *vn, ds, shape, *o); });
+        const double gbs = sessions * 2.0 * (pos + 1) * heads * hd * 2 / t / 1e9;
+        out["decode_attention"].push_back({{"kernel", kernel},
+                                           {"sessions", sessions},
+                                           {"keys", pos + 1},
+                                           {"seconds", t},
+                                           {"kv_GBps", gbs}});
+        std::printf("decode attention %-10s B=%-3d %8.1f us  %6.0f GB/s of K/V\n", kernel, sessions,
+                    t * 1e6, gbs);
       }
-      auto q = be.Alloc(sessions, heads * hd), kn = be.Alloc(sessions, heads * hd),
-           vn = be.Alloc(sessions, heads * hd), o = be.Alloc(sessions, heads * hd);
-      if (!q.ok() || !kn.ok() || !vn.ok() || !o.ok()) return Fail(absl::InternalError("alloc"));
-      const double t = TimeIt(be, [&] { be.DecodeAttention(*q, *kn, *vn, ds, shape, *o); });
-      const double gbs = sessions * 2.0 * (pos + 1) * heads * hd * 2 / t / 1e9;
-      out["decode_attention"].push_back(
-          {{"sessions", sessions}, {"keys", pos + 1}, {"seconds", t}, {"kv_GBps", gbs}});
-      std::printf("decode attention B=%-3d %8.1f us  %6.0f GB/s of K/V\n", sessions, t * 1e6, gbs);
     }
     const int T = 291;
-    auto qkv = be.Alloc(T, 3 * heads * hd), o = be.Alloc(T, heads * hd);
-    if (!qkv.ok() || !o.ok()) return Fail(absl::InternalError("alloc failed"));
     std::vector<int32_t> qpos(T);
     for (int i = 0; i < T; ++i) qpos[i] = i;
     const int64_t w = heads * hd;
-    const double t = TimeIt(be, [&] {
-      be.Attention(qkv->ColSlice(0, w), qpos, qkv->ColSlice(w, 2 * w), qkv->ColSlice(2 * w, 3 * w),
-                   {}, shape, *o);
-    });
-    out["prefill_attention"] = {{"rows", T}, {"seconds", t}};
-    std::printf("prefill attention T=%d  %8.1f us\n", T, t * 1e6);
+    for (Backend* pb : {&be, split_decode.get()}) {
+      if (pb == nullptr) continue;
+      const char* kernel = pb == &be ? "per_row" : "tiled";
+      auto qkv = pb->Alloc(T, 3 * heads * hd), o = pb->Alloc(T, heads * hd);
+      if (!qkv.ok() || !o.ok()) return Fail(absl::InternalError("alloc failed"));
+      const double t = TimeIt(*pb, [&] {
+        pb->Attention(qkv->ColSlice(0, w), qpos, qkv->ColSlice(w, 2 * w),
+                      qkv->ColSlice(2 * w, 3 * w), {}, shape, *o);
+      });
+      out["prefill_attention"].push_back({{"kernel", kernel}, {"rows", T}, {"seconds", t}});
+      std::printf("prefill attention %-7s T=%d  %8.1f us\n", kernel, T, t * 1e6);
+    }
   }
 
   // A launch: RMSNorm of one row.

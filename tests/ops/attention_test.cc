@@ -8,7 +8,8 @@
 //   (key_visible) whose K/V rows hold NaN (a dropped token's cache rows are never written, so
 //   on a GPU they hold whatever the allocation held), a peaky softmax, 0 query rows.
 // Tolerance kTolAttention = 1e-2 (op_test_util.h): f32 scores and softmax, probabilities
-// possibly rounded to bf16 before P·V, bf16 output.
+// possibly rounded to bf16 before P·V, bf16 output. Every Attention case runs both CUDA kernels:
+// the per-row one and the tiled one (CudaBackendOptions::tiled_attention).
 #include <cmath>
 #include <limits>
 #include <numeric>
@@ -137,6 +138,13 @@ class AttentionTest : public OpTest {
       VLA_ASSERT_OK_AND_ASSIGN(*out, Fetch(b, o));
     };
     ExpectCudaMatchesCpu(run, out_cols, kTolAttention, what);
+    // The tiled kernel (CudaBackendOptions::tiled_attention) on the same case.
+    VLA_ASSERT_OK_AND_ASSIGN(std::unique_ptr<Backend> tiled,
+                             MakeCudaBackend(0, CudaBackendOptions{.tiled_attention = true}));
+    std::vector<float> got, want;
+    ASSERT_NO_FATAL_FAILURE(run(*tiled, &got));
+    ASSERT_NO_FATAL_FAILURE(run(cpu(), &want));
+    EXPECT_TRUE(RelClose(got, want, out_cols, kTolAttention, what + ", tiled kernel"));
   }
 
   void CheckProbs(const AttnCase& c) {
@@ -185,6 +193,11 @@ TEST_F(AttentionTest, VitSelfAttentionOnFusedQkv) {
   CheckAttention({.tk = 256, .heads = 4, .kv_heads = 4, .head_dim = 24, .fused = true,
                   .out_row = 256});
   CheckAttention({.tk = 257, .heads = 3, .kv_heads = 3, .head_dim = 64, .fused = true});
+  // SigLIP's real head_dim (72: the tiled kernel's 16-query tiles with 36 dim pairs) and the
+  // largest supported one (256: the tiled kernel's shared memory past 48 KB).
+  CheckAttention({.tk = 256, .heads = 2, .kv_heads = 2, .head_dim = 72, .fused = true});
+  CheckAttention({.tk = 41, .heads = 1, .kv_heads = 1, .head_dim = 256, .causal = true,
+                  .fused = true});
 }
 
 TEST_F(AttentionTest, CausalPrefillOverThePrompt) {

@@ -4,6 +4,11 @@
 // [0, position] with its own mask. Positions differ per session (0, 17, 290, ...), the caches
 // are views of longer allocations, q / k_new / v_new are ColSlices of one fused QKV row block.
 // Tolerance kTolAttention = 1e-2 on the output (op_test_util.h); the caches are exact.
+// Both CUDA kernels run every case: one block per (row, head), and split over keys
+// (CudaBackendOptions::split_decode_attention: several blocks per head merged by a second kernel;
+// cases below cover one and many splits, splits with several tiles of keys, splits whose keys are
+// all masked or past the position, the scalar-load path (hd % 8 != 0) and an odd head_dim, which
+// falls back to the first kernel).
 #include <cmath>
 #include <limits>
 #include <vector>
@@ -75,16 +80,24 @@ class DecodeAttentionTest : public OpTest {
         out->insert(out->end(), v.begin(), v.end());
       }
     };
-    std::vector<float> got, want;
-    ASSERT_NO_FATAL_FAILURE(run(cuda(), &got));
+    std::vector<float> want;
     ASSERT_NO_FATAL_FAILURE(run(cpu(), &want));
-    ASSERT_EQ(got.size(), want.size());
-    const auto out_end = static_cast<std::ptrdiff_t>(b * qd);
-    EXPECT_TRUE(RelClose({got.data(), got.data() + out_end}, {want.data(), want.data() + out_end},
-                         qd, kTolAttention, what + ": attention output"));
-    EXPECT_TRUE(RelClose({got.data() + out_end, got.data() + got.size()},
-                         {want.data() + out_end, want.data() + want.size()}, kvd, kTolExact,
-                         what + ": caches after the write (exact)"));
+    for (const bool split : {false, true}) {
+      const std::string kernel = split ? "split over keys" : "one block per (row, head)";
+      SCOPED_TRACE(kernel);
+      VLA_ASSERT_OK_AND_ASSIGN(
+          std::unique_ptr<Backend> be,
+          MakeCudaBackend(0, CudaBackendOptions{.split_decode_attention = split}));
+      std::vector<float> got;
+      ASSERT_NO_FATAL_FAILURE(run(*be, &got));
+      ASSERT_EQ(got.size(), want.size());
+      const auto out_end = static_cast<std::ptrdiff_t>(b * qd);
+      EXPECT_TRUE(RelClose({got.data(), got.data() + out_end}, {want.data(), want.data() + out_end},
+                           qd, kTolAttention, what + ", " + kernel + ": attention output"));
+      EXPECT_TRUE(RelClose({got.data() + out_end, got.data() + got.size()},
+                           {want.data() + out_end, want.data() + want.size()}, kvd, kTolExact,
+                           what + ", " + kernel + ": caches after the write (exact)"));
+    }
   }
 };
 
@@ -101,6 +114,18 @@ TEST_F(DecodeAttentionTest, SessionsAtDifferentPositions) {
          .masked = 0.4});
   Check({.positions = {300, 299, 298}, .heads = 6, .kv_heads = 3, .head_dim = 64, .masked = 0.5,
          .extra_rows = 1});
+}
+
+// The split kernel's edges: many splits with several 128-key tiles each (one session, two heads,
+// GQA), one split (rows x heads past 2 blocks per SM: the direct-write path), nearly every key
+// masked (whole splits empty), hd % 8 != 0 (scalar loads), an odd hd (the first kernel).
+TEST_F(DecodeAttentionTest, SplitOverKeysEdges) {
+  Check({.positions = {4000}, .heads = 2, .kv_heads = 1, .head_dim = 128, .masked = 0.2});
+  Check({.positions = {290, 291, 292, 293, 294, 295, 296, 297, 298, 299, 300, 301}, .heads = 32,
+         .kv_heads = 32, .head_dim = 128});
+  Check({.positions = {700, 3}, .heads = 4, .kv_heads = 4, .head_dim = 64, .masked = 0.97});
+  Check({.positions = {130, 9}, .heads = 3, .kv_heads = 3, .head_dim = 36, .masked = 0.3});
+  Check({.positions = {50}, .heads = 2, .kv_heads = 2, .head_dim = 33});
 }
 // clang-format on
 
