@@ -31,6 +31,7 @@ constexpr int kMaxErrorSamples = 10;
 struct SessionRecord {
   std::vector<std::vector<int32_t>> tokens;  // Per completed step.
   std::vector<double> e2e_ms;
+  std::vector<double> overhead_ms;  // e2e minus the model stages, per step
   std::map<std::string, std::vector<double>> stage_ms;
   double reuse_sum = 0;
   double decode_passes_sum = 0;
@@ -98,8 +99,12 @@ void RunSession(PolicyClient& client, const LoadgenOptions& options,
       break;
     }
     rec->e2e_ms.push_back(std::chrono::duration<double, std::milli>(end - begin).count());
-    for (const auto& [stage, ms] : reply->stats().durations_ms())
+    double model_ms = 0;
+    for (const auto& [stage, ms] : reply->stats().durations_ms()) {
       rec->stage_ms[stage].push_back(ms);
+      if (stage == "vision" || stage == "prefill" || stage == "decode") model_ms += ms;
+    }
+    rec->overhead_ms.push_back(rec->e2e_ms.back() - model_ms);
     rec->tokens.emplace_back(reply->tokens().begin(), reply->tokens().end());
     rec->reuse_sum += reply->stats().reuse_ratio();
     rec->decode_passes_sum += reply->stats().decode_passes();
@@ -263,7 +268,7 @@ absl::StatusOr<LoadgenResult> RunLoadgen(PolicyClient& client, const LoadgenOpti
   result.steps_per_session = options.steps;
   result.wall_s = wall_s;
   result.target_rate = options.rate > 0 ? options.rate : 0;
-  std::vector<double> e2e;
+  std::vector<double> e2e, overhead;
   std::map<std::string, std::vector<double>> stages;
   double reuse_sum = 0, passes_sum = 0;
   int64_t action_values = 0;
@@ -277,6 +282,7 @@ absl::StatusOr<LoadgenResult> RunLoadgen(PolicyClient& client, const LoadgenOpti
     result.steps_ok += static_cast<int64_t>(rec.e2e_ms.size());
     if (rec.complete && rec.errors.empty()) ++result.sessions_ok;
     e2e.insert(e2e.end(), rec.e2e_ms.begin(), rec.e2e_ms.end());
+    overhead.insert(overhead.end(), rec.overhead_ms.begin(), rec.overhead_ms.end());
     for (const auto& [stage, v] : rec.stage_ms) {
       stages[stage].insert(stages[stage].end(), v.begin(), v.end());
     }
@@ -287,6 +293,7 @@ absl::StatusOr<LoadgenResult> RunLoadgen(PolicyClient& client, const LoadgenOpti
     for (const absl::Status& s : rec.errors) count_error(s);
   }
   result.end_to_end = Summarize(e2e);
+  result.server_overhead = Summarize(overhead);
   for (auto& [stage, v] : stages) result.stages[stage] = Summarize(v);
   if (result.steps_ok > 0) {
     result.mean_reuse_ratio = reuse_sum / result.steps_ok;
@@ -342,7 +349,10 @@ nlohmann::json LoadgenResultToJson(const LoadgenResult& r) {
       {"actions_per_s", r.actions_per_s},
       {"mean_reuse_ratio", r.mean_reuse_ratio},
       {"mean_decode_passes", r.mean_decode_passes},
-      {"latency_ms", {{"end_to_end", LatencySummaryToJson(r.end_to_end)}, {"stages", stages}}},
+      {"latency_ms",
+       {{"end_to_end", LatencySummaryToJson(r.end_to_end)},
+        {"server_overhead", LatencySummaryToJson(r.server_overhead)},
+        {"stages", stages}}},
       {"errors", {{"total", r.total_errors()}, {"by_code", errors}, {"samples", r.error_samples}}},
       {"mode", r.target_rate > 0 ? "open_loop" : "closed_loop"},
       {"target_rate", r.target_rate},
@@ -375,6 +385,7 @@ std::string FormatLoadgenResult(const LoadgenResult& r) {
                            name, s.p50, s.p90, s.p99, s.mean, s.max);
   };
   out += line("end_to_end", r.end_to_end);
+  out += line("overhead", r.server_overhead);  // end_to_end minus vision + prefill + decode
   for (const auto& [stage, s] : r.stages) out += line(stage, s);
   absl::StrAppendFormat(&out, "mean reuse ratio %.3f  mean decode passes %.2f\n",
                         r.mean_reuse_ratio, r.mean_decode_passes);

@@ -66,6 +66,10 @@ struct LoadgenResult {
   double mean_reuse_ratio = 0;
   double mean_decode_passes = 0;
   LatencySummary end_to_end;                      // Client-measured Step round trips.
+  // Per step, end_to_end minus the server's model stages (durations_ms "vision", "prefill",
+  // "decode"): what serving adds to the model — gRPC both ways, queueing, image decode,
+  // preprocessing, selection, bookkeeping (issue 9's "server overhead per step").
+  LatencySummary server_overhead;
   std::map<std::string, LatencySummary> stages;   // From StepStats.durations_ms.
   std::map<std::string, int64_t> errors_by_code;  // e.g. {"UNAVAILABLE": 3}.
   std::vector<std::string> error_samples;         // First few error messages.

@@ -1,5 +1,6 @@
 #include "selection/entropy.h"
 
+#include <bit>
 #include <cmath>
 
 #include "absl/status/status.h"
@@ -30,21 +31,42 @@ absl::StatusOr<std::array<float, kNumVisualTokens>> VisualEntropyFromGrey(
     return absl::InvalidArgumentError(absl::StrCat("VisualEntropy: grey image must be 224x224 = ",
                                                    kGreyBytes, " bytes, got ", grey224.size()));
   }
+  // -p·log2(p) of a bin holding `count` of a patch's pixels (the same double expression per
+  // term, so the sums below are bit-identical to computing it in the loop).
+  struct Terms {
+    double v[kPatchPixels + 1];
+    Terms() {
+      v[0] = 0.0;  // 0 log 0 := 0
+      for (int count = 1; count <= kPatchPixels; ++count) {
+        const double p = static_cast<double>(count) / kPatchPixels;
+        v[count] = -(p * std::log2(p));
+      }
+    }
+  };
+  static const Terms* const terms = new Terms();
   std::array<float, kNumVisualTokens> out{};
+  // Only the bins a patch touches are summed, in ascending bin order as a full scan would, so
+  // the result is bit-identical; `seen` marks them and the sum clears them for the next patch.
+  std::array<int, 256> hist{};
   for (int k = 0; k < kNumVisualTokens; ++k) {
-    std::array<int, 256> hist{};
+    std::uint64_t seen[4] = {0, 0, 0, 0};
     const int row0 = (k / kGridSide) * kPatchSide;
     const int col0 = (k % kGridSide) * kPatchSide;
     for (int y = row0; y < row0 + kPatchSide; ++y) {
-      for (int x = col0; x < col0 + kPatchSide; ++x) {
-        ++hist[grey224[static_cast<std::size_t>(y) * kImageSide + x]];
+      const std::uint8_t* row = grey224.data() + static_cast<std::size_t>(y) * kImageSide + col0;
+      for (int x = 0; x < kPatchSide; ++x) {
+        const int v = row[x];
+        ++hist[v];
+        seen[v >> 6] |= std::uint64_t{1} << (v & 63);
       }
     }
     double h = 0.0;
-    for (int count : hist) {
-      if (count == 0) continue;  // 0 log 0 := 0
-      const double p = static_cast<double>(count) / kPatchPixels;
-      h -= p * std::log2(p);
+    for (int w = 0; w < 4; ++w) {
+      for (std::uint64_t bits = seen[w]; bits != 0; bits &= bits - 1) {
+        const int v = w * 64 + std::countr_zero(bits);
+        h += terms->v[hist[v]];
+        hist[v] = 0;
+      }
     }
     out[k] = static_cast<float>(h / 8.0);  // log2(G) with G = 256
   }

@@ -20,11 +20,12 @@ absl::StatusOr<std::array<float, kNumVisualTokens>> PatchSimilarity(
   for (int k = 0; k < kNumVisualTokens; ++k) {
     const int row0 = (k / kGridSide) * kPatchSide;
     const int col0 = (k % kGridSide) * kPatchSide;
-    std::int64_t dot = 0, aa = 0, bb = 0;
+    // 32-bit sums are exact: at most 14·14·3 · 255² = 38,232,900 < 2³¹ (and they vectorize).
+    std::int32_t dot = 0, aa = 0, bb = 0;
     for (int y = row0; y < row0 + kPatchSide; ++y) {
       const std::size_t base = (std::size_t{static_cast<unsigned>(y)} * kImageSide + col0) * 3;
       for (std::size_t j = base; j < base + kPatchSide * 3; ++j) {
-        const std::int64_t a = prev_rgb[j], b = cur_rgb[j];
+        const std::int32_t a = prev_rgb[j], b = cur_rgb[j];
         dot += a * b;
         aa += a * a;
         bb += b * b;

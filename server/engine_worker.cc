@@ -334,7 +334,8 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
   const openvla::ModelInfo& info = pipeline_->info();
   std::vector<Job*> ready;
   for (Job* job : jobs) {
-    job->queue_ms = MsBetween(job->received, t_start);
+    // Waiting for this thread: receipt to now, less the image decode done before the handoff.
+    job->queue_ms = std::max(0.0, MsBetween(job->received, t_start) - job->decode_image_ms);
     SessionRecord* rec = nullptr;
     if (job->kind == Job::kPredict) {
       auto engine = pipeline_->NewSession(job->config.instruction, job->config.unnorm_key);
@@ -454,7 +455,8 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
     d["queue"] = job.queue_ms;
     d["decode_image"] = job.decode_image_ms;
     d["selection"] = job.selection_ms;
-    d["vision"] = r.timings.preprocess_ms + r.timings.vision_ms;
+    d["preprocess"] = r.timings.preprocess_ms;
+    d["vision"] = r.timings.vision_ms;
     d["prefill"] = r.timings.prefill_ms;
     d["decode"] = r.timings.decode_ms;
     d["total"] = MsBetween(job.received, t_end);

@@ -80,7 +80,8 @@ Metrics::Metrics() : registry_(std::make_shared<prometheus::Registry>()) {
                      .Name("vla_model_info")
                      .Help("The loaded model (value 1)")
                      .Register(*registry_);
-  for (const char* stage : {"queue", "decode_image", "vision", "selection", "prefill", "decode", "total"}) {
+  for (const char* stage : {"queue", "decode_image", "preprocess", "vision", "selection", "prefill",
+                            "decode", "total"}) {
     step_duration_->Add({{"stage", stage}}, DurationBuckets());
   }
 }

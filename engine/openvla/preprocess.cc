@@ -132,14 +132,29 @@ absl::StatusOr<std::vector<float>> NormalizeForTowers(const RgbImage& rgb) {
     return absl::InvalidArgumentError(
         absl::StrCat("towers need a 224x224 RGB image, got ", rgb.width, "x", rgb.height));
   }
+  // Every output is a function of one byte and its channel: a table per (tower, channel) of the
+  // same float expression, built once, gives bit-identical values at a lookup per output.
+  struct Tables {
+    float v[6][256];
+    Tables() {
+      for (int c = 0; c < 3; ++c) {
+        for (int b = 0; b < 256; ++b) {
+          const float x = static_cast<float>(b) / 255.0f;
+          v[c][b] = (x - kDinoMean[c]) / kDinoStd[c];
+          v[3 + c][b] = (x - kSiglipMean[c]) / kSiglipStd[c];
+        }
+      }
+    }
+  };
+  static const Tables* const tables = new Tables();
   constexpr int kPlane = kImageSize * kImageSize;
   std::vector<float> out(6 * kPlane);
-  for (int i = 0; i < kPlane; ++i) {
-    for (int c = 0; c < 3; ++c) {
-      const float x = static_cast<float>(rgb.pixels[i * 3 + c]) / 255.0f;
-      out[c * kPlane + i] = (x - kDinoMean[c]) / kDinoStd[c];
-      out[(3 + c) * kPlane + i] = (x - kSiglipMean[c]) / kSiglipStd[c];
-    }
+  const uint8_t* px = rgb.pixels.data();
+  for (int c = 0; c < 6; ++c) {
+    const float* t = tables->v[c];
+    const uint8_t* src = px + c % 3;
+    float* dst = out.data() + static_cast<size_t>(c) * kPlane;
+    for (int i = 0; i < kPlane; ++i) dst[i] = t[src[3 * i]];
   }
   return out;
 }

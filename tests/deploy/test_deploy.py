@@ -542,7 +542,8 @@ class LiveMonitoringTest(unittest.TestCase):
 
     def test_step_latency_and_reuse_scraped(self):
         total = sum(self.steps.values())
-        for stage in ("total", "queue", "decode_image", "vision", "selection", "prefill", "decode"):
+        for stage in ("total", "queue", "decode_image", "preprocess", "vision", "selection", "prefill",
+                      "decode"):
             self.assertEqual(
                 self.value(f'vla_step_duration_seconds_count{{job="vla-server", stage="{stage}"}}'),
                 total, stage)
