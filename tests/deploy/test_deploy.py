@@ -572,16 +572,27 @@ class LiveMonitoringTest(unittest.TestCase):
         self.assertGreater(by_policy["infoentropy"], 0)
 
     def test_alert_rules_loaded_and_evaluated(self):
-        groups = json.loads(http_get(self.prom + "/api/v1/rules"))["data"]["groups"]
-        rules = {r["name"]: r for g in groups for r in g["rules"]}
+        def rules_now():
+            groups = json.loads(http_get(self.prom + "/api/v1/rules"))["data"]["groups"]
+            return {r["name"]: r for g in groups for r in g["rules"]}
+
+        rules = rules_now()
         alerts = dict(alert_expressions(os.path.join(DEPLOY, "prometheus/alerts.yml")))
         self.assertEqual(set(rules), set(alerts))
         for name, r in rules.items():
             self.assertEqual(r["health"], "ok", f"{name}: {r.get('lastError')}")
             # Pending (or firing) exactly when its expression selects something now; on this
             # CPU server the p99 and the client-error share (the rejected Predicts) may cross
-            # their GPU-fleet thresholds, which is the rules working.
-            self.assertEqual(r["state"] != "inactive", bool(self._query(alerts[name])), name)
+            # their GPU-fleet thresholds, which is the rules working. The rule's state is from
+            # its last evaluation (every 1 s) and the query is of now, so a scrape between the
+            # two can make them differ for a moment: agreement must be reached within 10 s.
+            def agree():
+                state = rules_now()[name]["state"]
+                return (state != "inactive") == bool(self._query(alerts[name]))
+
+            self.assertTrue(self._wait(agree, 10),
+                            f"{name}: state {rules_now()[name]['state']}, expression selects "
+                            f"{self._query(alerts[name])}")
         self.assertEqual(rules["VlaServerDown"]["state"], "inactive")
         self.assertEqual(rules["VlaServerErrors"]["state"], "inactive")
         self.assertEqual(rules["VlaKvCacheNearFull"]["state"], "inactive")
