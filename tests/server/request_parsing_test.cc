@@ -107,6 +107,22 @@ TEST(RequestParsingTest, MalformedWireStillFails) {
       << "an overlong varint";
 }
 
+// Lengths are read as protobuf reads them: at most 5 bytes, below 2 GB. A 6-byte length of 0
+// (found by tests/fuzz/request_fuzzer) and a 5-byte one whose last byte is 8 or more are refused
+// by both parsers; a 5-byte zero-padded length is accepted by both.
+TEST(RequestParsingTest, LengthsAreReadAsProtobufReadsThem) {
+  const std::vector<std::pair<std::string, const char*>> cases = {
+      {std::string("\x0a\x80\x80\x80\x80\x80\x00", 7), "6-byte length"},
+      {std::string("\x0a\x80\x80\x80\x80\x08", 6), "5th length byte 8"},
+      {std::string("\x0a\x80\x80\x80\x80\x00", 6), "5-byte zero length"},
+      {std::string("\x0a\x83\x80\x00xyz", 6), "3-byte length 3"},
+  };
+  for (const auto& [wire, what] : cases) {
+    StepRequest strict, lenient;
+    EXPECT_EQ(ParseKeepingInvalidUtf8(wire, &lenient), strict.ParseFromString(wire)) << what;
+  }
+}
+
 TEST(RequestParsingTest, TheServersDeserializationKeepsTheBytesAndServiceRefusesThem) {
   StepRequest req;
   req.set_session_id(std::string("\xff\xfe", 2));

@@ -17,17 +17,41 @@ using google::protobuf::io::CodedInputStream;
 
 constexpr int kMaxDepth = 64;  // protobuf's own default recursion limit is 100
 
-// Skips the value of one field whose tag was just read; `payload` receives a length-delimited
-// value. false on a malformed value.
-bool SkipValue(CodedInputStream& in, uint32_t tag, const char* base, std::string_view* payload) {
+// Reads the length of a length-delimited value at wire[at] exactly as protobuf's parser does
+// (ReadSize in parse_context.h): at most 5 bytes, the 5th below 8, the value at most
+// INT32_MAX - 16. CodedInputStream::ReadVarint32 is laxer (up to 10 bytes, high bits dropped):
+// it read `0x80 0x80 0x80 0x80 0x80 0x3b` as 0 where protobuf refuses the message.
+bool ReadSizeLikeProtobuf(std::string_view wire, int at, uint32_t* size, int* bytes) {
+  uint64_t value = 0;
+  for (int i = 0; i < 5; ++i) {
+    if (at + i >= static_cast<int>(wire.size())) return false;
+    const auto b = static_cast<uint8_t>(wire[at + i]);
+    if (i == 4 && b >= 8) return false;
+    value |= static_cast<uint64_t>(b & 0x7f) << (7 * i);
+    if (b < 0x80) {
+      if (value > static_cast<uint64_t>(INT32_MAX) - 16) return false;
+      *size = static_cast<uint32_t>(value);
+      *bytes = i + 1;
+      return true;
+    }
+  }
+  return false;  // unreachable: the 5th byte is < 8, so it ends the varint
+}
+
+// Skips the value of one field whose tag was just read from `wire`; `payload` receives a
+// length-delimited value. false on a malformed value.
+bool SkipValue(CodedInputStream& in, uint32_t tag, std::string_view wire,
+               std::string_view* payload) {
   if (WireFormatLite::GetTagWireType(tag) != WireFormatLite::WIRETYPE_LENGTH_DELIMITED) {
     return WireFormatLite::SkipField(&in, tag);  // varints, fixed, groups (as unknown fields)
   }
   uint32_t n;
-  if (!in.ReadVarint32(&n)) return false;
+  int size_bytes;
+  if (!ReadSizeLikeProtobuf(wire, in.CurrentPosition(), &n, &size_bytes)) return false;
+  if (!in.Skip(size_bytes)) return false;
   const int at = in.CurrentPosition();
   if (!in.Skip(static_cast<int>(n))) return false;
-  *payload = std::string_view(base + at, n);
+  *payload = wire.substr(static_cast<size_t>(at), n);
   return true;
 }
 
@@ -44,7 +68,7 @@ bool MergeLenient(std::string_view wire, Message* msg, int depth, bool stop_at_i
     const int start = in.CurrentPosition();
     const uint32_t tag = in.ReadTag();
     std::string_view payload;
-    if (tag == 0 || !SkipValue(in, tag, wire.data(), &payload)) return false;
+    if (tag == 0 || !SkipValue(in, tag, wire, &payload)) return false;
     const std::string_view field_wire = wire.substr(start, in.CurrentPosition() - start);
     const auto field_in = [&] {
       return CodedInputStream(reinterpret_cast<const uint8_t*>(field_wire.data()),
