@@ -246,16 +246,6 @@ absl::Status At(const std::string& where, const json& obj, const absl::Status& s
 
 }  // namespace
 
-absl::StatusOr<vla::v1::DecodeMode> ParseDecodeModeName(const std::string& name) {
-  vla::v1::DecodeMode mode;
-  if (!vla::v1::DecodeMode_Parse("DECODE_MODE_" + absl::AsciiStrToUpper(name), &mode) ||
-      mode == vla::v1::DECODE_MODE_UNSPECIFIED) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "unknown decode mode \"", name, "\"; known: greedy verify verify_in_prefill relaxed"));
-  }
-  return mode;
-}
-
 absl::StatusOr<FarmManifest> ParseFarmManifest(const std::string& text, const std::string& name,
                                                const std::string& base_dir) {
   FarmManifest manifest;

@@ -68,9 +68,6 @@ absl::StatusOr<FarmManifest> ParseFarmManifest(const std::string& text, const st
 // NOT_FOUND if it cannot be read.
 absl::StatusOr<FarmManifest> LoadFarmManifest(const std::string& path);
 
-// "greedy", "verify", "verify_in_prefill", "relaxed" (case-insensitive) -> DecodeMode.
-absl::StatusOr<vla::v1::DecodeMode> ParseDecodeModeName(const std::string& name);
-
 }  // namespace vla::clients
 
 #endif  // VLA_CLIENTS_FARM_MANIFEST_H_

@@ -98,16 +98,15 @@ int main(int argc, char** argv) {
   absl::StatusOr<vla::v1::ReuseParams> params = ParseReuseParams(absl::GetFlag(FLAGS_params));
   if (!params.ok()) return Usage(std::string(params.status().message()));
   const std::string mode = absl::GetFlag(FLAGS_decode_mode);
-  vla::v1::DecodeMode decode_mode;
-  if (!vla::v1::DecodeMode_Parse("DECODE_MODE_" + absl::AsciiStrToUpper(mode), &decode_mode) ||
-      decode_mode == vla::v1::DECODE_MODE_UNSPECIFIED) {
-    return Usage("--decode_mode: expected greedy, verify, verify_in_prefill or relaxed");
+  absl::StatusOr<vla::v1::DecodeMode> decode_mode = ParseDecodeModeName(mode);
+  if (!decode_mode.ok()) {
+    return Usage("--decode_mode: " + std::string(decode_mode.status().message()));
   }
   options.start.set_instruction(absl::GetFlag(FLAGS_instruction));
   options.start.set_unnorm_key(absl::GetFlag(FLAGS_unnorm_key));
   options.start.set_policy(*policy);
   *options.start.mutable_params() = *params;
-  options.start.set_decode_mode(decode_mode);
+  options.start.set_decode_mode(*decode_mode);
 
   ClientOptions client_options;
   client_options.rpc_timeout = absl::Seconds(std::min(timeout_s, deadline_s));

@@ -146,13 +146,12 @@ int RunEpisodeCommand(PolicyClient& client) {
   options.start.set_session_id(absl::GetFlag(FLAGS_session_id));
   options.start.set_policy(*policy);
   *options.start.mutable_params() = *params;
-  const std::string mode = absl::GetFlag(FLAGS_decode_mode);
-  vla::v1::DecodeMode decode_mode;
-  if (!vla::v1::DecodeMode_Parse("DECODE_MODE_" + absl::AsciiStrToUpper(mode), &decode_mode) ||
-      decode_mode == vla::v1::DECODE_MODE_UNSPECIFIED) {
-    return Usage("--decode_mode: expected greedy, verify, verify_in_prefill or relaxed");
+  absl::StatusOr<vla::v1::DecodeMode> decode_mode =
+      ParseDecodeModeName(absl::GetFlag(FLAGS_decode_mode));
+  if (!decode_mode.ok()) {
+    return Usage("--decode_mode: " + std::string(decode_mode.status().message()));
   }
-  options.start.set_decode_mode(decode_mode);
+  options.start.set_decode_mode(*decode_mode);
   if (absl::GetFlag(FLAGS_relaxed_bins) < 0) return Usage("--relaxed_bins must be >= 0");
   options.start.set_relaxed_bins(static_cast<uint32_t>(absl::GetFlag(FLAGS_relaxed_bins)));
 

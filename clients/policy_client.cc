@@ -80,6 +80,16 @@ std::string FormatStatus(const absl::Status& status) {
   return absl::StrCat(absl::StatusCodeToString(status.code()), ": ", status.message());
 }
 
+absl::StatusOr<vla::v1::DecodeMode> ParseDecodeModeName(const std::string& name) {
+  vla::v1::DecodeMode mode;
+  if (!vla::v1::DecodeMode_Parse("DECODE_MODE_" + absl::AsciiStrToUpper(name), &mode) ||
+      mode == vla::v1::DECODE_MODE_UNSPECIFIED) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "unknown decode mode \"", name, "\"; known: greedy verify verify_in_prefill relaxed"));
+  }
+  return mode;
+}
+
 absl::StatusOr<ReusePolicy> ParsePolicyName(absl::string_view name) {
   std::string key = absl::StrReplaceAll(absl::AsciiStrToLower(name), {{"-", "_"}});
   if (key.empty() || key == "default" || key == "unspecified") {

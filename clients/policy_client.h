@@ -41,6 +41,10 @@ absl::StatusOr<vla::v1::ReusePolicy> ParsePolicyName(absl::string_view name);
 // The inverse: "default" for POLICY_UNSPECIFIED, "unknown(N)" for values this build lacks.
 std::string PolicyName(vla::v1::ReusePolicy policy);
 
+// "greedy", "verify", "verify_in_prefill", "relaxed" (case-insensitive) -> DecodeMode; another
+// name (also "unspecified") is INVALID_ARGUMENT naming the known ones.
+absl::StatusOr<vla::v1::DecodeMode> ParseDecodeModeName(const std::string& name);
+
 // Parses "k1=40,k2=60,schedule_steps=10,similarity_threshold=0.996" into ReuseParams. Keys are
 // the ReuseParams field names; values must parse as the field's type (unsigned integer or
 // number). Empty input gives empty params. An unknown key or bad value is INVALID_ARGUMENT.

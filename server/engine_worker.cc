@@ -37,12 +37,9 @@ bool IsValidSessionId(const std::string& id) {
                      [](char c) { return (c >= '0' && c <= '9') || (c >= 'a' && c <= 'f'); });
 }
 
-enum class SessionState { kCreated, kRunning, kEnded };
-
 struct EngineWorker::SessionRecord {
   std::string id;
   EpisodeConfig config;
-  SessionState state = SessionState::kCreated;
   std::unique_ptr<openvla::Session> engine;
   ReuseState reuse;  // next_t, previous frame and statistics (step_planner.h)
   std::optional<StepReply> last_reply;
@@ -355,10 +352,6 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
       }
       rec = *found;
       rec->last_used = t_start;
-      if (rec->state == SessionState::kEnded) {
-        job->Fail(absl::FailedPreconditionError(absl::StrCat("session ", rec->id, " has ended")));
-        continue;
-      }
       const int next_t = rec->reuse.next_t;
       if (rec->last_reply && job->timestep == next_t - 1) {
         job->step_done(*rec->last_reply);  // a retry: the stored reply, unchanged
@@ -475,7 +468,6 @@ void EngineWorker::RunSteps(std::vector<Job*>& jobs) {
       }
       CommitStep(job.plan, r, std::move(job.frame), std::move(visual), std::move(text),
                  rec.reuse);
-      rec.state = SessionState::kRunning;
       rec.sum_reuse_ratio += reply.reused / 256.0;
       rec.sum_prefill += reply.prefill_flops;
       rec.sum_full += reply.full_prefill_flops;

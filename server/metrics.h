@@ -38,7 +38,7 @@ class Metrics {
   // One step's action decoding: decode passes run and draft tokens accepted, by decode mode.
   void ObserveDecode(const std::string& mode, int passes, int accepted);
   void CountRequest(const std::string& rpc, const std::string& code);
-  void SessionEvent(const std::string& event);  // started|ended|expired|evicted
+  void SessionEvent(const std::string& event);  // started|ended|expired (no session is evicted)
   void SetSessionsActive(double n);
   void SetKvBytes(double used, double budget);
   void SetModelInfo(const std::string& model, const std::string& device);

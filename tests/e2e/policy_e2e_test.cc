@@ -36,13 +36,8 @@ constexpr int kSteps = 5;
 constexpr int kVisualTokens = 256;
 const char kInstruction[] = "pick up the black bowl and place it on the plate";
 
-std::string ClientBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-client"; }
-
-// The static-camera video: VLA_VTEST_AVI, else opencv-doc's copy.
-std::string VtestPath() {
-  if (const char* p = std::getenv("VLA_VTEST_AVI"); p != nullptr && *p) return p;
-  return "/usr/share/doc/opencv-doc/examples/data/vtest.avi";
-}
+using vla::testing::ClientBinary;
+using vla::testing::VtestPath;
 
 class E2eBase : public ::testing::Test {
  protected:

@@ -52,7 +52,7 @@ const char kInstruction[] = "pick up the red block";
 
 using vla::testing::ServerBinary;
 using vla::testing::TestServer;
-std::string ClientBinary() { return std::string(VLA_BINARY_DIR) + "/bin/vla-client"; }
+using vla::testing::ClientBinary;
 
 // CRC-32 (IEEE) as PNG chunks use it.
 uint32_t Crc32(const std::string& bytes) {
