@@ -8,11 +8,6 @@
 
 namespace vla::selection {
 
-std::uint8_t PilLuma(std::uint8_t r, std::uint8_t g, std::uint8_t b) {
-  const std::uint32_t y = 19595u * r + 38470u * g + 7471u * b + 0x8000u;
-  return static_cast<std::uint8_t>(y >> 16);
-}
-
 absl::StatusOr<std::vector<std::uint8_t>> GreyPil(std::span<const std::uint8_t> rgb224) {
   if (rgb224.size() != kFrameBytes) {
     return absl::InvalidArgumentError(absl::StrCat(

@@ -14,7 +14,10 @@ namespace vla::selection {
 
 // PIL's convert("L") luma (ITU-R BT.601 in fixed point, A.9 item 10):
 // Y = (19595 R + 38470 G + 7471 B + 32768) >> 16.
-std::uint8_t PilLuma(std::uint8_t r, std::uint8_t g, std::uint8_t b);
+inline std::uint8_t PilLuma(std::uint8_t r, std::uint8_t g, std::uint8_t b) {
+  const std::uint32_t y = 19595u * r + 38470u * g + 7471u * b + 0x8000u;
+  return static_cast<std::uint8_t>(y >> 16);
+}
 
 // Grey image (kGreyBytes, row-major) of a 224x224x3 frame with PilLuma. Error: wrong size.
 absl::StatusOr<std::vector<std::uint8_t>> GreyPil(std::span<const std::uint8_t> rgb224);
