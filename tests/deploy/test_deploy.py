@@ -19,6 +19,7 @@ Environment: VLA_SOURCE_DIR, VLA_BINARY_DIR (set by ctest). Needs promtool and p
 (deploy/install-deps.sh). Every wait is bounded; the whole run takes ~20-40 s.
 """
 
+import copy
 import functools
 import json
 import math
@@ -351,7 +352,7 @@ class StaticConfigTest(unittest.TestCase):
         self.assertEqual(pod["spec"]["securityContext"]["runAsGroup"], int(gid.group(1)))
         kubectl = shutil.which("kubectl")
         if kubectl:  # not installed by deploy/install-deps.sh: rendered when present
-            for overlay in ("base", "checkpoint"):
+            for overlay in ("base", "checkpoint", "tls"):
                 r = run([kubectl, "kustomize", os.path.join(DEPLOY, "k8s", overlay)], timeout=60)
                 self.assertEqual(r.returncode, 0, r.stderr)
                 rendered = {d["kind"]: d for d in yaml.safe_load_all(r.stdout)}
@@ -658,6 +659,119 @@ class TlsHealthProbeTest(unittest.TestCase):
                 self.assertEqual(plain.returncode, 1, "a plaintext probe of a TLS port")
                 no_cert = run([probe, target, f"--tls_ca={pki}/ca.pem", "--timeout_s=2"], timeout=30)
                 self.assertEqual(no_cert.returncode, 1, "mutual TLS without a client certificate")
+            finally:
+                stop(server)
+
+
+def strategic_merge(dst, patch):
+    """The part of Kubernetes' strategic merge the overlays use: maps merge key by key, lists of
+    maps with a "name" merge by name, other values replace."""
+    for key, value in patch.items():
+        if isinstance(value, dict) and isinstance(dst.get(key), dict):
+            strategic_merge(dst[key], value)
+        elif (isinstance(value, list) and isinstance(dst.get(key), list) and value
+              and all(isinstance(v, dict) and "name" in v for v in value + dst[key])):
+            by_name = {d["name"]: d for d in dst[key]}
+            for v in value:
+                if v["name"] in by_name:
+                    strategic_merge(by_name[v["name"]], v)
+                else:
+                    dst[key].append(copy.deepcopy(v))
+        else:
+            dst[key] = copy.deepcopy(value)
+
+
+def json_patch(doc, ops):
+    """RFC 6902 "add" and "replace" (the ops the overlays use; "-" appends to a list)."""
+    for op in ops:
+        *parents, last = [int(p) if p.isdigit() else p for p in op["path"].split("/")[1:]]
+        node = doc
+        for p in parents:
+            node = node[p]
+        if op["op"] == "add" and last == "-":
+            node.append(copy.deepcopy(op["value"]))
+        elif op["op"] in ("add", "replace"):
+            if op["op"] == "replace":
+                node[last]  # must exist
+            node[last] = copy.deepcopy(op["value"])
+        else:
+            raise AssertionError(f"unsupported op {op}")
+
+
+class KubernetesTlsOverlayTest(unittest.TestCase):
+    """deploy/k8s/tls applied to the base Deployment by hand (kubectl is not installed here):
+    the flags it adds are the server's, its Secret is mounted where the flags point, and its exec
+    probes, run as written (paths mapped to the build and a throwaway PKI), answer SERVING from a
+    server started with the overlay's TLS flags."""
+
+    def overlay_deployment(self):
+        tdir = os.path.join(DEPLOY, "k8s", "tls")
+        kz = yaml.safe_load(read(os.path.join(tdir, "kustomization.yaml")))
+        self.assertEqual(kz["resources"], ["../base"])
+        (dep,) = [d for d in yaml.safe_load_all(read(os.path.join(DEPLOY, "k8s", "base",
+                                                                  "deployment.yaml")))]
+        for p in kz["patches"]:
+            patch = yaml.safe_load(read(os.path.join(tdir, p["path"])))
+            if "target" in p:
+                self.assertEqual(p["target"], {"kind": dep["kind"], "name": dep["metadata"]["name"]})
+                json_patch(dep, patch)
+            else:
+                self.assertEqual((patch["kind"], patch["metadata"]["name"]),
+                                 (dep["kind"], dep["metadata"]["name"]))
+                strategic_merge(dep, patch)
+        return dep
+
+    def test_overlay_flags_mount_and_exec_probes(self):
+        dep = self.overlay_deployment()
+        pod = dep["spec"]["template"]["spec"]
+        (c,) = pod["containers"]
+        self.assertEqual(flags_in(c["args"]) - server_flags(), set())
+        tls_args = [a for a in c["args"] if a.startswith("--tls")]
+        self.assertEqual(sorted(a.split("=")[0] for a in tls_args), ["--tls_cert", "--tls_key"])
+        (mount,) = [m for m in c["volumeMounts"] if m["name"] == "tls"]
+        (vol,) = [v for v in pod["volumes"] if v["name"] == "tls"]
+        self.assertTrue(mount["readOnly"])
+        self.assertEqual(vol["secret"]["secretName"], "vla-server-tls")
+        self.assertEqual(pod["securityContext"]["fsGroup"], pod["securityContext"]["runAsGroup"])
+        files = {"tls.crt": "server.pem", "tls.key": "server.key", "ca.crt": "ca.pem"}
+        for a in tls_args:
+            path = a.split("=", 1)[1]
+            self.assertEqual(os.path.dirname(path), mount["mountPath"], a)
+            self.assertIn(os.path.basename(path), files, a)
+        probe_bin = IMAGE_ROOT + "bin/vla-health-probe"
+        for name in ("startupProbe", "readinessProbe", "livenessProbe"):
+            probe = c[name]
+            self.assertNotIn("grpc", probe, name)
+            cmd = probe["exec"]["command"]
+            self.assertEqual(cmd[0], probe_bin, name)
+            self.assertEqual(flag_value(cmd, "server").rsplit(":", 1)[1], str(GRPC_PORT), name)
+            self.assertLess(int(flag_value(cmd, "timeout_s")), probe["timeoutSeconds"], name)
+
+        # The exec probes, as written, against a server started with the overlay's TLS flags.
+        with tempfile.TemporaryDirectory(prefix="vla-deploy-k8s-tls-") as tmp:
+            pki = os.path.join(tmp, "pki")
+            r = run([os.path.join(SRC, "tests", "e2e", "make_test_pki.sh"), pki], timeout=60)
+            self.assertEqual(r.returncode, 0, r.stderr)
+
+            def local(arg):
+                for secret_file, pki_file in files.items():
+                    arg = arg.replace(f"{mount['mountPath']}/{secret_file}",
+                                      os.path.join(pki, pki_file))
+                return arg.replace(IMAGE_ROOT + "bin/", os.path.join(BUILD, "bin") + "/")
+
+            server, addrs = start_server(
+                [os.path.join(BUILD, "bin", "vla-server"), "--listen=127.0.0.1:0",
+                 "--metrics_listen=", "--device=cpu", *[local(a) for a in tls_args]], tmp,
+                "k8s-tls")
+            try:
+                port = addrs["grpc"].rsplit(":", 1)[1]
+                for name in ("startupProbe", "readinessProbe", "livenessProbe"):
+                    cmd = [local(a) for a in c[name]["exec"]["command"]]
+                    cmd = [a.replace(f":{GRPC_PORT}", f":{port}") if a.startswith("--server=")
+                           else a for a in cmd]
+                    r = run(cmd, timeout=30)
+                    self.assertEqual((r.returncode, r.stdout.strip()), (0, "SERVING"),
+                                     f"{name}: {cmd}\n{r.stderr}")
             finally:
                 stop(server)
 

@@ -6,7 +6,9 @@
 #
 # Writes into DIR (created), every key unencrypted P-256, every certificate valid 2 days:
 #   ca.pem ca.key                 the test CA
-#   server.pem server.key         CN=localhost, SAN DNS:localhost IP:127.0.0.1, signed by ca
+#   server.pem server.key         CN=localhost, SAN DNS:localhost DNS:vla-server (the k8s
+#                                 Service name deploy/k8s/tls's probes check) IP:127.0.0.1,
+#                                 signed by ca
 #   client-a.pem client-a.key     CN=robot-a, clientAuth, signed by ca
 #   client-b.pem client-b.key     CN=robot-b, clientAuth, signed by ca
 #   rogue-ca.pem rogue-ca.key     another CA, which the server does not trust
@@ -38,7 +40,7 @@ leaf() {  # leaf NAME CN ISSUER EXTENSIONS
 ca ca "vla test CA"
 ca rogue-ca "vla rogue CA"
 leaf server localhost ca \
-  "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=serverAuth\nsubjectAltName=DNS:localhost,IP:127.0.0.1"
+  "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=serverAuth\nsubjectAltName=DNS:localhost,DNS:vla-server,IP:127.0.0.1"
 client_ext="basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=clientAuth"
 leaf client-a robot-a ca "$client_ext"
 leaf client-b robot-b ca "$client_ext"

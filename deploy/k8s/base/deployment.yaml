@@ -59,8 +59,8 @@ spec:
               nvidia.com/gpu: 1
           # gRPC health (grpc.health.v1, the server as a whole): SERVING once the model is loaded
           # and the port is open, NOT_SERVING while draining after SIGTERM. Kubernetes' grpc:
-          # probes speak plaintext only: with --tls_cert, use exec probes running
-          # /opt/vla/bin/vla-health-probe --tls_ca=... (no bearer token needed) instead.
+          # probes speak plaintext only: deploy/k8s/tls turns on TLS and replaces them with exec
+          # probes running /opt/vla/bin/vla-health-probe over TLS.
           startupProbe:  # loading a 7B checkpoint: up to 10 minutes
             grpc:
               port: 50051
