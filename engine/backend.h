@@ -139,6 +139,12 @@ class Backend {
     int64_t captures = 0, replays = 0, aborts = 0;
   };
   virtual GraphStats graph_stats() const { return {}; }
+
+  // Bytes this backend could still allocate now: the device's free memory (CUDA), the host's
+  // MemAvailable (CPU). UNIMPLEMENTED where unknown. Sizes "auto" budgets (PipelineOptions).
+  virtual absl::StatusOr<int64_t> AvailableMemoryBytes() {
+    return absl::UnimplementedError(name() + " cannot tell its free memory");
+  }
 };
 
 std::unique_ptr<Backend> MakeCpuBackend();

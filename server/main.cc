@@ -35,7 +35,9 @@ ABSL_FLAG(std::string, device, "auto",
 ABSL_FLAG(int64_t, max_receive_message_bytes, 8 << 20, "largest accepted request message");
 ABSL_FLAG(int, max_image_side, 4096, "largest accepted image width or height, in pixels");
 ABSL_FLAG(int64_t, max_image_pixels, 4096LL * 4096, "largest accepted image width*height");
-ABSL_FLAG(int64_t, kv_cache_budget_bytes, 8LL << 30, "byte budget of all sessions' KV caches");
+ABSL_FLAG(int64_t, kv_cache_budget_bytes, 0,
+          "byte budget of all sessions' KV caches; 0 = auto: the device's free memory after the "
+          "weights (the host's MemAvailable on the CPU) less max(4 GiB, a tenth of it)");
 ABSL_FLAG(int, max_sessions, 1024, "largest number of live sessions");
 ABSL_FLAG(int, session_ttl_seconds, 600, "idle time after which a session expires");
 ABSL_FLAG(int, max_batch, 8, "most Steps of distinct sessions run as one batch");
@@ -94,6 +96,7 @@ int main(int argc, char** argv) {
   popts.kv_budget_bytes = absl::GetFlag(FLAGS_kv_cache_budget_bytes);
   auto pipeline = vla::openvla::Pipeline::Create(popts, std::move(*backend));
   if (!pipeline.ok()) return Fail(pipeline.status());
+  const int64_t kv_budget = (*pipeline)->kv_budget_bytes();
 
   vla::server::Metrics metrics;
   const std::string metrics_listen = absl::GetFlag(FLAGS_metrics_listen);
@@ -136,6 +139,9 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "vla-server: serving %s on %s (model %s, device %s), metrics on %s\n",
                "vla.v1.PolicyService", grpc_addr.c_str(), popts.model_dir.c_str(),
                worker.model_info().device.c_str(), metrics.bound_address().c_str());
+  std::fprintf(stderr, "vla-server: KV cache budget %.2f GiB%s\n",
+               static_cast<double>(kv_budget) / (1LL << 30),
+               popts.kv_budget_bytes == 0 ? " (auto)" : "");
   const bool tls = !absl::GetFlag(FLAGS_tls_cert).empty();
   std::fprintf(stderr, "vla-server: gRPC port: %s%s, %s\n", tls ? "TLS" : "plaintext",
                absl::GetFlag(FLAGS_tls_client_ca).empty() ? "" : ", client certificates required",

@@ -5,7 +5,9 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <fstream>
 #include <limits>
+#include <sstream>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -22,6 +24,41 @@ class CpuBackend final : public Backend {
   Device device() const override { return Device::kCpu; }
   std::string name() const override { return "cpu"; }
   DType activation_dtype() const override { return DType::kF32; }
+
+  // /proc/meminfo's MemAvailable (Linux's estimate of what can be allocated without swapping),
+  // or less when this process's memory cgroup (v2, else v1) has a limit closer to its usage:
+  // in a container the node's free memory is not the container's.
+  absl::StatusOr<int64_t> AvailableMemoryBytes() override {
+    int64_t available = -1;
+    std::ifstream in("/proc/meminfo");
+    std::string line;
+    while (std::getline(in, line)) {
+      std::istringstream fields(line);
+      std::string key, unit;
+      int64_t kib = -1;
+      if (fields >> key >> kib >> unit && key == "MemAvailable:" && unit == "kB" && kib >= 0) {
+        available = kib * 1024;
+        break;
+      }
+    }
+    if (available < 0) return absl::UnimplementedError("cpu: no MemAvailable in /proc/meminfo");
+    const auto read_number = [](const char* path) -> int64_t {  // -1: absent or "max"
+      std::ifstream f(path);
+      int64_t v = -1;
+      return f >> v ? v : -1;
+    };
+    for (const auto& [limit_path, usage_path] :
+         {std::pair{"/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"},
+          std::pair{"/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                    "/sys/fs/cgroup/memory/memory.usage_in_bytes"}}) {
+      const int64_t limit = read_number(limit_path), usage = read_number(usage_path);
+      if (limit > 0 && usage >= 0) {
+        available = std::min(available, std::max<int64_t>(limit - usage, 0));
+        break;
+      }
+    }
+    return available;
+  }
 
   absl::StatusOr<Tensor> Alloc(int64_t rows, int64_t cols) override {
     if (rows < 0 || cols < 0) return absl::InvalidArgumentError("negative tensor size");

@@ -85,6 +85,13 @@ class CudaBackend final : public Backend {
 
   Device device() const override { return Device::kCuda; }
   std::string name() const override { return name_; }
+
+  absl::StatusOr<int64_t> AvailableMemoryBytes() override {
+    Enter();
+    size_t free = 0, total = 0;
+    RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMemGetInfo(&free, &total)));
+    return static_cast<int64_t>(free);
+  }
   DType activation_dtype() const override { return DType::kBF16; }
 
   absl::StatusOr<Tensor> Alloc(int64_t rows, int64_t cols) override {

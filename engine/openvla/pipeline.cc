@@ -1,5 +1,6 @@
 #include "engine/openvla/pipeline.h"
 
+#include <algorithm>
 #include <chrono>
 #include <filesystem>
 
@@ -19,6 +20,11 @@ double MsSince(std::chrono::steady_clock::time_point t0) {
 
 Pipeline::~Pipeline() = default;
 
+int64_t AutoKvBudget(int64_t available) {
+  const int64_t reserve = std::max(kAutoKvReserveBytes, available / 10);
+  return available > reserve ? available - reserve : 0;
+}
+
 absl::StatusOr<std::unique_ptr<Pipeline>> Pipeline::Create(const PipelineOptions& options,
                                                            std::unique_ptr<Backend> backend) {
   if (backend == nullptr) return absl::InvalidArgumentError("no backend");
@@ -37,7 +43,27 @@ absl::StatusOr<std::unique_ptr<Pipeline>> Pipeline::Create(const PipelineOptions
     return absl::InvalidArgumentError(
         absl::StrCat("statistics have ", cfg.action_dim(), " action dimensions; OpenVLA decodes 7"));
   }
-  p->pool_ = kv_cache::KvPool::Create(p->backend_.get(), options.kv_budget_bytes);
+  if (options.kv_budget_bytes < 0) {
+    return absl::InvalidArgumentError(absl::StrCat("KV cache budget ", options.kv_budget_bytes,
+                                                   " bytes: must be >= 0 (0 = auto)"));
+  }
+  int64_t budget = options.kv_budget_bytes;
+  if (budget == 0) {  // auto, now that the weights are resident
+    RETURN_IF_ERROR(p->backend_->Synchronize());
+    absl::StatusOr<int64_t> available = p->backend_->AvailableMemoryBytes();
+    if (!available.ok()) {
+      return absl::Status(available.status().code(),
+                          absl::StrCat("KV cache budget auto: ", available.status().message(),
+                                       "; give the budget in bytes"));
+    }
+    budget = AutoKvBudget(*available);
+    if (budget == 0) {
+      return absl::ResourceExhaustedError(absl::StrCat(
+          "KV cache budget auto: ", *available, " bytes available on ", p->backend_->name(),
+          " after the weights, less than the ", kAutoKvReserveBytes, "-byte reserve"));
+    }
+  }
+  p->pool_ = kv_cache::KvPool::Create(p->backend_.get(), budget);
   ModelInfo& info = p->info_;
   info.model_dir = options.model_dir;
   info.device = p->backend_->name();

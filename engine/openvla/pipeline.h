@@ -23,8 +23,14 @@ inline constexpr int kActionTokens = 7;
 
 struct PipelineOptions {
   std::string model_dir;
+  // Byte budget of all sessions' KV caches. 0 = auto: what the backend can still allocate once
+  // the weights are loaded (Backend::AvailableMemoryBytes) less a reserve for activations and
+  // workspaces, kAutoKvReserveBytes or a tenth of it, whichever is more.
   int64_t kv_budget_bytes = 8LL << 30;
 };
+inline constexpr int64_t kAutoKvReserveBytes = 4LL << 30;
+// The auto budget for `available` bytes; 0 when nothing is left.
+int64_t AutoKvBudget(int64_t available);
 
 struct ModelInfo {
   std::string model_dir;
@@ -91,6 +97,8 @@ class Pipeline {
   OpenVlaModel& model() { return *model_; }
   const tokenizer::Tokenizer& tokenizer() const { return *tokenizer_; }
   const kv_cache::KvPool& kv_pool() const { return *pool_; }
+  // The budget in use (PipelineOptions::kv_budget_bytes, or what auto chose).
+  int64_t kv_budget_bytes() const { return pool_->budget_bytes(); }
 
   // Validates the instruction and unnorm key (INVALID_ARGUMENT naming the problem) and takes a
   // KV cache from the pool (RESOURCE_EXHAUSTED when the budget is spent).

@@ -9,6 +9,6 @@ data:
   VLA_DEVICE: auto                          # the requested GPU when visible, else the CPU
   VLA_MAX_BATCH: "8"
   VLA_MAX_SESSIONS: "1024"
-  VLA_KV_CACHE_BUDGET_BYTES: "8589934592"   # 8 GiB
+  VLA_KV_CACHE_BUDGET_BYTES: "0"            # auto: free GPU memory after the weights - reserve
   VLA_SESSION_TTL_SECONDS: "600"
   VLA_DEFAULT_POLICY: infoentropy
