@@ -81,6 +81,7 @@ struct EngineWorker::Job {
 EngineWorker::EngineWorker(WorkerOptions options, std::unique_ptr<openvla::Pipeline> pipeline,
                            Metrics* metrics)
     : options_(options),
+      replies_(std::make_unique<ReplyDispatcher>(options.reply_thread)),
       pipeline_(std::move(pipeline)),
       metrics_(metrics),
       gone_(static_cast<size_t>(std::max(0, options.remembered_sessions))) {
@@ -124,6 +125,7 @@ void EngineWorker::Stop() {
   }
   cv_.notify_all();
   if (thread_.joinable()) thread_.join();
+  replies_->Drain();  // the replies of the jobs that finished
 }
 
 void EngineWorker::Enqueue(std::unique_ptr<Job> job) {
@@ -142,7 +144,7 @@ void EngineWorker::SubmitStart(EpisodeConfig config, Callback<StartReply> done) 
   auto job = std::make_unique<Job>();
   job->kind = Job::kStart;
   job->config = std::move(config);
-  job->start_done = std::move(done);
+  job->start_done = OnReplyThread(std::move(done));
   Enqueue(std::move(job));
 }
 
@@ -157,7 +159,7 @@ void EngineWorker::SubmitStep(std::string session_id, int timestep, openvla::Rgb
   job->frame = std::move(frame);
   job->decode_image_ms = decode_image_ms;
   job->received = received;
-  job->step_done = std::move(done);
+  job->step_done = OnReplyThread(std::move(done));
   Enqueue(std::move(job));
 }
 
@@ -172,7 +174,7 @@ void EngineWorker::SubmitPredict(std::string instruction, std::string unnorm_key
   job->frame = std::move(frame);
   job->decode_image_ms = decode_image_ms;
   job->received = received;
-  job->step_done = std::move(done);
+  job->step_done = OnReplyThread(std::move(done));
   Enqueue(std::move(job));
 }
 
@@ -182,7 +184,7 @@ void EngineWorker::SubmitEnd(std::string session_id, Callback<EndReply> done,
   job->kind = Job::kEnd;
   job->session_id = std::move(session_id);
   job->owner = std::move(owner);
-  job->end_done = std::move(done);
+  job->end_done = OnReplyThread(std::move(done));
   Enqueue(std::move(job));
 }
 

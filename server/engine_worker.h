@@ -2,16 +2,18 @@
 // reactors submit jobs with a completion callback and return at once; the worker batches the
 // Steps that are waiting (distinct sessions, up to max_batch) into one Pipeline::Step.
 //
-// Callbacks run on the engine thread and must not block.
+// Callbacks run on the worker's reply thread (ReplyDispatcher: in the order the engine finished
+// the jobs, so the engine thread never waits on a send; WorkerOptions::reply_thread false: on
+// the engine thread) and must not block. Stop() returns once every callback has run.
 #pragma once
 
 #include <chrono>
 #include <condition_variable>
 #include <deque>
 #include <functional>
+#include <map>
 #include <memory>
 #include <mutex>
-#include <map>
 #include <string>
 #include <thread>
 #include <vector>
@@ -20,6 +22,7 @@
 #include "engine/openvla/pipeline.h"
 #include "server/episode_types.h"
 #include "server/metrics.h"
+#include "server/reply_dispatcher.h"
 #include "server/session_history.h"
 
 namespace vla::server {
@@ -32,6 +35,8 @@ struct WorkerOptions {
   // How many expired or ended session ids are remembered (the newest), so that a call on one
   // says "expired" / "has ended" rather than "unknown session" (server/session_history.h).
   int remembered_sessions = 4096;
+  // Completion callbacks on a thread of their own (reply_dispatcher.h) rather than the engine's.
+  bool reply_thread = true;
 };
 
 class EngineWorker {
@@ -78,7 +83,17 @@ class EngineWorker {
   void Expire();
   void UpdateGauges();
 
+  // `done` wrapped to run on the reply dispatcher.
+  template <typename T>
+  Callback<T> OnReplyThread(Callback<T> done) {
+    ReplyDispatcher* replies = replies_.get();
+    return [replies, done = std::move(done)](absl::StatusOr<T> r) {
+      replies->Post([done, r = std::move(r)]() mutable { done(std::move(r)); });
+    };
+  }
+
   WorkerOptions options_;
+  std::unique_ptr<ReplyDispatcher> replies_;
   std::unique_ptr<openvla::Pipeline> pipeline_;
   Metrics* metrics_;
   std::mutex mu_;

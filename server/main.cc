@@ -41,6 +41,9 @@ ABSL_FLAG(int64_t, kv_cache_budget_bytes, 0,
 ABSL_FLAG(int, max_sessions, 1024, "largest number of live sessions");
 ABSL_FLAG(int, session_ttl_seconds, 600, "idle time after which a session expires");
 ABSL_FLAG(int, max_batch, 8, "most Steps of distinct sessions run as one batch");
+ABSL_FLAG(bool, reply_thread, true,
+          "send replies from a thread of their own, so the engine never waits on a send (false: "
+          "from the engine thread; for comparison)");
 ABSL_FLAG(std::string, default_policy, "infoentropy", "policy when a request leaves it unset");
 ABSL_FLAG(std::string, ready_file, "",
           "when serving, write {\"grpc\": HOST:PORT, \"metrics\": HOST:PORT} to this file");
@@ -111,6 +114,7 @@ int main(int argc, char** argv) {
   wopts.session_ttl = std::chrono::seconds(absl::GetFlag(FLAGS_session_ttl_seconds));
   wopts.max_sessions = absl::GetFlag(FLAGS_max_sessions);
   wopts.default_policy = *policy;
+  wopts.reply_thread = absl::GetFlag(FLAGS_reply_thread);
   vla::server::EngineWorker worker(wopts, std::move(*pipeline), &metrics);
   worker.Start();
 
