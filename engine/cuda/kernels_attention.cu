@@ -152,7 +152,7 @@ __device__ inline float WarpMax(float v) {
 
 // Block-wide max / sum of one value per thread (`red` holds kSplitWarps floats; every thread gets
 // the result; contains the __syncthreads it needs, so all threads must call it).
-__device__ inline float BlockMax(float v, float *red) {
+__device__ inline float BlockMax(float v, float* red) {
   v = WarpMax(v);
   if (threadIdx.x % 32 == 0) red[threadIdx.x / 32] = v;
   __syncthreads();
@@ -161,7 +161,7 @@ __device__ inline float BlockMax(float v, float *red) {
   __syncthreads();
   return r;
 }
-__device__ inline float BlockSum(float v, float *red) {
+__device__ inline float BlockSum(float v, float* red) {
   v = WarpSum(v);
   if (threadIdx.x % 32 == 0) red[threadIdx.x / 32] = v;
   __syncthreads();
@@ -174,12 +174,12 @@ __device__ inline float BlockSum(float v, float *red) {
 // q·k of one key row (hd elements) against the scaled query in shared memory; kVec: 16-byte loads
 // (row 16-byte aligned, hd % 8 == 0).
 template <bool kVec>
-__device__ inline float KeyDot(const bf16 *kj, const float *qs, int hd) {
+__device__ inline float KeyDot(const bf16* kj, const float* qs, int hd) {
   float dot = 0.f;
   if constexpr (kVec) {
     for (int d = 0; d < hd; d += 8) {
-      const uint4 raw = *reinterpret_cast<const uint4 *>(kj + d);
-      const __nv_bfloat162 *pr = reinterpret_cast<const __nv_bfloat162 *>(&raw);
+      const uint4 raw = *reinterpret_cast<const uint4*>(kj + d);
+      const __nv_bfloat162* pr = reinterpret_cast<const __nv_bfloat162*>(&raw);
 #pragma unroll
       for (int e = 0; e < 4; ++e) {
         const float2 f = __bfloat1622float2(pr[e]);
@@ -193,9 +193,9 @@ __device__ inline float KeyDot(const bf16 *kj, const float *qs, int hd) {
 }
 
 template <bool kVec>
-__device__ void DecodeSplitBody(const bf16 *q, const bf16 *k, int64_t sk, const bf16 *v, int64_t sv,
-                                int64_t k0, int64_t k1, const uint8_t *vis, int hd, float scale,
-                                float *m_out, float *l_out, float *acc_out) {
+__device__ void DecodeSplitBody(const bf16* q, const bf16* k, int64_t sk, const bf16* v, int64_t sv,
+                                int64_t k0, int64_t k1, const uint8_t* vis, int hd, float scale,
+                                float* m_out, float* l_out, float* acc_out) {
   __shared__ float qs[kMaxHeadDim];
   __shared__ float ps[kSplitThreads];
   __shared__ float red[kSplitWarps];
@@ -224,10 +224,10 @@ __device__ void DecodeSplitBody(const bf16 *q, const bf16 *k, int64_t sk, const 
       for (int64_t jj = group; jj < n; jj += groups) {
         const float pj = ps[jj];
         if (pj == 0.f) continue;
-        const bf16 *vj = v + (t0 + jj) * sv + 2 * pair;
+        const bf16* vj = v + (t0 + jj) * sv + 2 * pair;
         float2 f;
         if constexpr (kVec) {
-          f = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162 *>(vj));
+          f = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(vj));
         } else {
           f = make_float2(__bfloat162float(vj[0]), __bfloat162float(vj[1]));
         }
@@ -253,9 +253,9 @@ __device__ void DecodeSplitBody(const bf16 *q, const bf16 *k, int64_t sk, const 
 
 // Row b, head h, split z (grid: rows x heads x splits).
 __global__ void __launch_bounds__(kSplitThreads)
-    DecodeSplitKernel(const bf16 *q, int64_t sq, const DecodeSlot *__restrict__ slots,
-                      int num_heads, int num_kv_heads, int hd, float scale, int splits, bf16 *out,
-                      int64_t so, float *partials) {
+    DecodeSplitKernel(const bf16* q, int64_t sq, const DecodeSlot* __restrict__ slots,
+                      int num_heads, int num_kv_heads, int hd, float scale, int splits, bf16* out,
+                      int64_t so, float* partials) {
   const DecodeSlot s = slots[blockIdx.x];
   const int h = blockIdx.y, z = blockIdx.z;
   const int kvh = h / (num_heads / num_kv_heads);
@@ -263,9 +263,9 @@ __global__ void __launch_bounds__(kSplitThreads)
   const int64_t chunk = (nk + splits - 1) / splits;
   const int64_t k0 = z * chunk < nk ? z * chunk : nk;
   const int64_t k1 = k0 + chunk < nk ? k0 + chunk : nk;
-  const bf16 *k = static_cast<const bf16 *>(s.k) + kvh * hd;
-  const bf16 *v = static_cast<const bf16 *>(s.v) + kvh * hd;
-  const bf16 *qr = q + blockIdx.x * sq + h * hd;
+  const bf16* k = static_cast<const bf16*>(s.k) + kvh * hd;
+  const bf16* v = static_cast<const bf16*>(s.v) + kvh * hd;
+  const bf16* qr = q + blockIdx.x * sq + h * hd;
   // 16-byte loads where every key / value row of this head is 16-byte aligned.
   const bool vec = hd % 8 == 0 && (reinterpret_cast<uintptr_t>(k) % 16) == 0 &&
                    (reinterpret_cast<uintptr_t>(v) % 16) == 0 && (s.sk * 2) % 16 == 0 &&
@@ -285,11 +285,11 @@ __global__ void __launch_bounds__(kSplitThreads)
   __syncthreads();
   if (splits == 1) {
     const float inv = l > 0.f ? 1.f / l : 0.f;  // no visible key: zeros, as on the CPU
-    bf16 *o = out + blockIdx.x * so + h * hd;
+    bf16* o = out + blockIdx.x * so + h * hd;
     for (int d = threadIdx.x; d < hd; d += kSplitThreads) o[d] = __float2bfloat16_rn(acc[d] * inv);
     return;
   }
-  float *part = partials + ((int64_t{blockIdx.x} * num_heads + h) * splits + z) * (hd + 2);
+  float* part = partials + ((int64_t{blockIdx.x} * num_heads + h) * splits + z) * (hd + 2);
   if (threadIdx.x == 0) {
     part[0] = m;
     part[1] = l;
@@ -299,9 +299,9 @@ __global__ void __launch_bounds__(kSplitThreads)
 
 // Merges the splits' partials of row b, head h (grid: rows x heads).
 __global__ void __launch_bounds__(kSplitThreads)
-    DecodeCombineKernel(const float *__restrict__ partials, int num_heads, int hd, int splits,
-                        bf16 *out, int64_t so) {
-  const float *part = partials + (int64_t{blockIdx.x} * num_heads + blockIdx.y) * splits * (hd + 2);
+    DecodeCombineKernel(const float* __restrict__ partials, int num_heads, int hd, int splits,
+                        bf16* out, int64_t so) {
+  const float* part = partials + (int64_t{blockIdx.x} * num_heads + blockIdx.y) * splits * (hd + 2);
   float gm = -INFINITY;
   for (int z = 0; z < splits; ++z) {
     if (part[z * (hd + 2) + 1] > 0.f) gm = fmaxf(gm, part[z * (hd + 2)]);
@@ -314,7 +314,7 @@ __global__ void __launch_bounds__(kSplitThreads)
     gl += lz * f[z];
   }
   const float inv = gl > 0.f ? 1.f / gl : 0.f;
-  bf16 *o = out + blockIdx.x * so + blockIdx.y * hd;
+  bf16* o = out + blockIdx.x * so + blockIdx.y * hd;
   for (int d = threadIdx.x; d < hd; d += kSplitThreads) {
     float s = 0.f;
     for (int z = 0; z < splits; ++z) s += f[z] == 0.f ? 0.f : part[z * (hd + 2) + 2 + d] * f[z];
@@ -346,16 +346,16 @@ size_t TiledSmemBytes(int hd) {
 }
 
 __global__ void __launch_bounds__(kTileThreads)
-    AttentionTiledKernel(AttentionArgs a, bf16 *out, int64_t so) {
+    AttentionTiledKernel(AttentionArgs a, bf16* out, int64_t so) {
   extern __shared__ __align__(16) unsigned char smem[];
   const int hd = a.head_dim, kpad = hd + 2, pairs = hd / 2;
-  float *qs = reinterpret_cast<float *>(smem);                // [kTileQ][hd]
-  bf16 *ks = reinterpret_cast<bf16 *>(qs + kTileQ * hd);      // [kTileK][kpad]
-  bf16 *vs = ks + kTileK * kpad;                              // [kTileK][kpad]
-  float *ss = reinterpret_cast<float *>(vs + kTileK * kpad);  // [kTileQ][kTileK]
-  float *row_m = ss + kTileQ * kTileK;
-  float *row_l = row_m + kTileQ;
-  float *row_c = row_l + kTileQ;
+  float* qs = reinterpret_cast<float*>(smem);                // [kTileQ][hd]
+  bf16* ks = reinterpret_cast<bf16*>(qs + kTileQ * hd);      // [kTileK][kpad]
+  bf16* vs = ks + kTileK * kpad;                             // [kTileK][kpad]
+  float* ss = reinterpret_cast<float*>(vs + kTileK * kpad);  // [kTileQ][kTileK]
+  float* row_m = ss + kTileQ * kTileK;
+  float* row_l = row_m + kTileQ;
+  float* row_c = row_l + kTileQ;
   const int64_t q0 = int64_t{blockIdx.x} * kTileQ;
   const int h = blockIdx.y;
   const int kvh = h / (a.num_heads / a.num_kv_heads);
@@ -363,7 +363,7 @@ __global__ void __launch_bounds__(kTileThreads)
   const int nq = static_cast<int>(a.num_q - q0 < kTileQ ? a.num_q - q0 : kTileQ);
 
   // The tile's queries (scaled), rows past num_q zero; the rows' softmax state.
-  const bf16 *qg = static_cast<const bf16 *>(a.q) + h * hd;
+  const bf16* qg = static_cast<const bf16*>(a.q) + h * hd;
   for (int i = tid; i < kTileQ * hd; i += kTileThreads) {
     const int r = i / hd, d = i % hd;
     qs[i] = r < nq ? __bfloat162float(qg[(q0 + r) * a.sq + d]) * a.scale : 0.f;
@@ -390,8 +390,8 @@ __global__ void __launch_bounds__(kTileThreads)
   for (int i = 0; i < 2 * kMaxItems; ++i) acc[i] = 0.f;
   const int items = kTileQ * pairs;
 
-  const bf16 *kg = static_cast<const bf16 *>(a.k) + kvh * hd;
-  const bf16 *vg = static_cast<const bf16 *>(a.v) + kvh * hd;
+  const bf16* kg = static_cast<const bf16*>(a.k) + kvh * hd;
+  const bf16* vg = static_cast<const bf16*>(a.v) + kvh * hd;
   for (int64_t k0 = 0; k0 < key_end; k0 += kTileK) {
     const int nk = static_cast<int>(key_end - k0 < kTileK ? key_end - k0 : kTileK);
     __syncthreads();  // the previous tile's k, v, p are no longer read
@@ -400,11 +400,11 @@ __global__ void __launch_bounds__(kTileThreads)
       const int r = i / pairs, d = 2 * (i % pairs);
       __nv_bfloat162 kv = __float2bfloat162_rn(0.f), vv = kv;
       if (r < nk && (a.key_visible == nullptr || a.key_visible[k0 + r] != 0)) {
-        kv = *reinterpret_cast<const __nv_bfloat162 *>(kg + (k0 + r) * a.sk + d);
-        vv = *reinterpret_cast<const __nv_bfloat162 *>(vg + (k0 + r) * a.sv + d);
+        kv = *reinterpret_cast<const __nv_bfloat162*>(kg + (k0 + r) * a.sk + d);
+        vv = *reinterpret_cast<const __nv_bfloat162*>(vg + (k0 + r) * a.sv + d);
       }
-      *reinterpret_cast<__nv_bfloat162 *>(ks + r * kpad + d) = kv;
-      *reinterpret_cast<__nv_bfloat162 *>(vs + r * kpad + d) = vv;
+      *reinterpret_cast<__nv_bfloat162*>(ks + r * kpad + d) = kv;
+      *reinterpret_cast<__nv_bfloat162*>(vs + r * kpad + d) = vv;
     }
     __syncthreads();
 
@@ -413,12 +413,12 @@ __global__ void __launch_bounds__(kTileThreads)
       float sc[kTileQ / 2];
 #pragma unroll
       for (int i = 0; i < kTileQ / 2; ++i) sc[i] = 0.f;
-      const __nv_bfloat162 *kr = reinterpret_cast<const __nv_bfloat162 *>(ks + col * kpad);
+      const __nv_bfloat162* kr = reinterpret_cast<const __nv_bfloat162*>(ks + col * kpad);
       for (int e = 0; e < pairs; ++e) {
         const float2 kf = __bfloat1622float2(kr[e]);
 #pragma unroll
         for (int i = 0; i < kTileQ / 2; ++i) {
-          const float2 qf = *reinterpret_cast<const float2 *>(qs + (r0 + 2 * i) * hd + 2 * e);
+          const float2 qf = *reinterpret_cast<const float2*>(qs + (r0 + 2 * i) * hd + 2 * e);
           sc[i] += qf.x * kf.x + qf.y * kf.y;
         }
       }
@@ -434,7 +434,7 @@ __global__ void __launch_bounds__(kTileThreads)
 
     // Online softmax, one warp per row (rows warp, warp + kTileWarps, ...).
     for (int r = warp; r < kTileQ; r += kTileWarps) {
-      float *sr = ss + r * kTileK;
+      float* sr = ss + r * kTileK;
       float mx = -INFINITY;
       for (int c = lane; c < kTileK; c += 32) mx = fmaxf(mx, sr[c]);
       mx = WarpMax(mx);
@@ -463,11 +463,11 @@ __global__ void __launch_bounds__(kTileThreads)
         const int r = item / pairs, d = 2 * (item % pairs);
         const float corr = row_c[r];
         float o0 = acc[2 * i] * corr, o1 = acc[2 * i + 1] * corr;
-        const float *pr = ss + r * kTileK;
+        const float* pr = ss + r * kTileK;
         for (int c = 0; c < nk; ++c) {
           const float pc = pr[c];
           const float2 vf =
-              __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162 *>(vs + c * kpad + d));
+              __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(vs + c * kpad + d));
           o0 += pc * vf.x;
           o1 += pc * vf.y;
         }
@@ -485,7 +485,7 @@ __global__ void __launch_bounds__(kTileThreads)
       if (r < nq) {
         const float l = row_l[r];
         const float inv = l > 0.f ? 1.f / l : 0.f;  // no visible key: zeros, as on the CPU
-        *reinterpret_cast<__nv_bfloat162 *>(out + (q0 + r) * so + h * hd + d) =
+        *reinterpret_cast<__nv_bfloat162*>(out + (q0 + r) * so + h * hd + d) =
             __floats2bfloat162_rn(acc[2 * i] * inv, acc[2 * i + 1] * inv);
       }
     }
@@ -566,14 +566,14 @@ cudaError_t Attention(const AttentionArgs& a, void* out, int64_t so, cudaStream_
   return cudaGetLastError();
 }
 
-bool AttentionTiledSupports(const AttentionArgs &a, const void *out, int64_t so) {
-  const auto aligned4 = [](const void *p) { return reinterpret_cast<uintptr_t>(p) % 4 == 0; };
+bool AttentionTiledSupports(const AttentionArgs& a, const void* out, int64_t so) {
+  const auto aligned4 = [](const void* p) { return reinterpret_cast<uintptr_t>(p) % 4 == 0; };
   return Valid(a) && a.head_dim % 2 == 0 && a.sq % 2 == 0 && a.sk % 2 == 0 && a.sv % 2 == 0 &&
          so % 2 == 0 && aligned4(a.q) && aligned4(a.k) && aligned4(a.v) && aligned4(out) &&
          TiledSmemBytes(a.head_dim) <= 200 * 1024;
 }
 
-cudaError_t AttentionTiled(const AttentionArgs &a, void *out, int64_t so, cudaStream_t stream) {
+cudaError_t AttentionTiled(const AttentionArgs& a, void* out, int64_t so, cudaStream_t stream) {
   if (!AttentionTiledSupports(a, out, so)) return cudaErrorInvalidValue;
   if (a.num_q > 0) {
     const size_t smem = TiledSmemBytes(a.head_dim);
@@ -585,7 +585,7 @@ cudaError_t AttentionTiled(const AttentionArgs &a, void *out, int64_t so, cudaSt
     }
     const dim3 grid(static_cast<unsigned>((a.num_q + kTileQ - 1) / kTileQ),
                     static_cast<unsigned>(a.num_heads));
-    AttentionTiledKernel<<<grid, kTileThreads, smem, stream>>>(a, static_cast<bf16 *>(out), so);
+    AttentionTiledKernel<<<grid, kTileThreads, smem, stream>>>(a, static_cast<bf16*>(out), so);
   }
   return cudaGetLastError();
 }
@@ -621,10 +621,10 @@ int64_t DecodeAttentionPartialFloats(int rows, int num_heads, int head_dim, int 
   return splits <= 1 ? 0 : int64_t{rows} * num_heads * splits * (head_dim + 2);
 }
 
-cudaError_t DecodeAttentionSplit(const void *q, int64_t sq, const void *k_new, int64_t sk_new,
-                                 const void *v_new, int64_t sv_new, const DecodeSlot *slots,
+cudaError_t DecodeAttentionSplit(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
+                                 const void* v_new, int64_t sv_new, const DecodeSlot* slots,
                                  int num_sessions, int num_heads, int num_kv_heads, int head_dim,
-                                 float scale, int splits, float *partials, void *out, int64_t so,
+                                 float scale, int splits, float* partials, void* out, int64_t so,
                                  cudaStream_t stream) {
   if (head_dim <= 0 || head_dim > kMaxHeadDim || head_dim % 2 != 0 || num_kv_heads <= 0 ||
       num_heads % num_kv_heads != 0 || (num_sessions > 0 && slots == nullptr) || splits < 1 ||
@@ -633,16 +633,16 @@ cudaError_t DecodeAttentionSplit(const void *q, int64_t sq, const void *k_new, i
   }
   if (num_sessions > 0) {
     const unsigned b = static_cast<unsigned>(num_sessions);
-    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<const bf16 *>(k_new), sk_new,
-                                             static_cast<const bf16 *>(v_new), sv_new, slots,
+    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<const bf16*>(k_new), sk_new,
+                                             static_cast<const bf16*>(v_new), sv_new, slots,
                                              int64_t{num_kv_heads} * head_dim);
     const dim3 grid(b, static_cast<unsigned>(num_heads), static_cast<unsigned>(splits));
     DecodeSplitKernel<<<grid, kSplitThreads, 0, stream>>>(
-        static_cast<const bf16 *>(q), sq, slots, num_heads, num_kv_heads, head_dim, scale, splits,
-        static_cast<bf16 *>(out), so, partials);
+        static_cast<const bf16*>(q), sq, slots, num_heads, num_kv_heads, head_dim, scale, splits,
+        static_cast<bf16*>(out), so, partials);
     if (splits > 1) {
       DecodeCombineKernel<<<dim3(b, static_cast<unsigned>(num_heads)), kSplitThreads, 0, stream>>>(
-          partials, num_heads, head_dim, splits, static_cast<bf16 *>(out), so);
+          partials, num_heads, head_dim, splits, static_cast<bf16*>(out), so);
     }
   }
   return cudaGetLastError();
