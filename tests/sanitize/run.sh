@@ -11,7 +11,8 @@
 #         episodes), and the e2e suites below. Its build also holds the fuzz targets
 #         (tests/fuzz/run.sh reuses it).
 #   tsan: ThreadSanitizer over the engine worker's threaded tests (EngineWorker*: the engine
-#         thread, its queue, batching, callbacks and Stop, with client threads calling at once;
+#         thread, its queue, batching, callbacks on the reply thread and Stop, with client threads
+#         calling at once; ReplyDispatcher*: posters racing a drain;
 #         not EveryPolicyRunsAWholeEpisode, which only adds model steps on the same threads).
 #         Not the e2e tests: Debian's gRPC is not built with TSan, and gRPC's C++ headers (in our
 #         objects) are ordered by its uninstrumented core, so every RPC reports gRPC racing with
@@ -44,7 +45,7 @@ case $mode in
     ;;
   tsan)
     targets=(vla_server_tests vla_tiny_model)
-    runs=("vla_server_tests ^EngineWorker ^EngineWorkerTest\\.EveryPolicyRunsAWholeEpisode$")
+    runs=("vla_server_tests ^(EngineWorker|ReplyDispatcher) ^EngineWorkerTest\\.EveryPolicyRunsAWholeEpisode$")
     ;;
   *) echo "usage: tests/sanitize/run.sh asan|tsan [BUILD_DIR]" >&2; exit 2 ;;
 esac
