@@ -65,7 +65,7 @@ int main(int argc, char** argv) {
   const std::string device = absl::GetFlag(FLAGS_device);
   auto fast = vla::MakeBackendFromSpec(device);
   if (!fast.ok()) return Fail(fast.status());
-  std::unique_ptr<Backend> cublas_only, split_decode;  // split_decode: tiled attention too
+  std::unique_ptr<Backend> cublas_only, second_attention;  // the split decode + tiled kernels
   if (device.rfind("cuda", 0) == 0) {
     const int index = device.size() > 5 ? std::atoi(device.c_str() + 5) : 0;
     auto b = vla::MakeCudaBackend(index, vla::CudaBackendOptions{.skinny_gemv = false});
@@ -74,7 +74,7 @@ int main(int argc, char** argv) {
     auto s = vla::MakeCudaBackend(
         index, vla::CudaBackendOptions{.split_decode_attention = true, .tiled_attention = true});
     if (!s.ok()) return Fail(s.status());
-    split_decode = std::move(*s);
+    second_attention = std::move(*s);
   }
   Backend& be = **fast;
   nlohmann::json out;
@@ -141,7 +141,7 @@ int main(int argc, char** argv) {
   {
     const int heads = small ? 4 : 32, hd = small ? 32 : 128, cap = 298, pos = 297;
     const vla::AttentionShape shape{heads, heads, hd, 1.0f / std::sqrt(float(hd)), true};
-    for (Backend* db : {&be, split_decode.get()}) {
+    for (Backend* db : {&be, second_attention.get()}) {
       if (db == nullptr) continue;
       const char* kernel = db == &be ? "per_head" : "split_keys";
       for (int sessions : {1, 8, 32}) {
@@ -169,7 +169,7 @@ int main(int argc, char** argv) {
     std::vector<int32_t> qpos(T);
     for (int i = 0; i < T; ++i) qpos[i] = i;
     const int64_t w = heads * hd;
-    for (Backend* pb : {&be, split_decode.get()}) {
+    for (Backend* pb : {&be, second_attention.get()}) {
       if (pb == nullptr) continue;
       const char* kernel = pb == &be ? "per_row" : "tiled";
       auto qkv = pb->Alloc(T, 3 * heads * hd), o = pb->Alloc(T, heads * hd);
