@@ -113,7 +113,7 @@ golden_reference() {
   esac
   step "golden tests on the regenerated files (VLA_GOLDEN_DATA=$regen)"
   VLA_GOLDEN_DATA="$regen" timeout 600 "$BUILD_DIR/bin/vla_golden_tests"
-  VLA_GOLDEN_DATA="$regen" timeout 600 "$BUILD_DIR/bin/vla_unit_tests" \
+  VLA_GOLDEN_DATA="$regen" timeout 600 "$BUILD_DIR/bin/vla_engine_tests" \
     --gtest_filter='Llama2TokenizerTest.GoldenCasePromptIdsMatchTheEnginesPromptPath'
 }
 golden_reference

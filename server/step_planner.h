@@ -3,7 +3,7 @@
 // moves on once the engine ran the step (CommitStep) or failed it (MarkStepFailed). Pure
 // functions over plain structs: no gRPC, no threads, no backend calls.
 //
-// Invariants the worker relies on (and tests/server/reuse_exactness_test.cc checks):
+// Invariants the worker relies on (and tests/episode/reuse_exactness_test.cc checks):
 //   - the state changes only in CommitStep / MarkStepFailed, so a step that fails before the
 //     engine runs (selection error) or a retried timestep leaves it as it was;
 //   - after MarkStepFailed the next plan is a full prefill (the KV cache may be partly

@@ -292,7 +292,7 @@ run_step episode 60 episode
 # --- compute-sanitizer, with the CPU-side tests alongside ----------------------------------------
 cpu_tests() {
   local rc=0 t
-  for t in unit:vla_unit_tests selection:vla_selection_tests server:vla_server_tests e2e:vla_e2e_tests; do
+  for t in engine:vla_engine_tests selection:vla_selection_tests episode:vla_episode_tests server:vla_server_tests e2e:vla_e2e_tests; do
     [[ -x "$BIN/${t#*:}" ]] || continue
     echo "=== ${t#*:}"
     gtest "${t%%:*}" "${t#*:}" || rc=1

@@ -24,7 +24,7 @@ every code point and on random strings dense in sigmas, cased and case-ignorable
 Outputs (both committed; rerun after changing Python, and record the version):
   engine/tokenizer/unicode_lower_table.inc         the compact tables (included by unicode_lower.cc)
   engine/tokenizer/unicode_lower_test_vectors.inc  vectors measured with str.lower() for
-                                                   tests/unit/unicode_lower_test.cc
+                                                   tests/engine/unicode_lower_test.cc
 
 Usage:  python3 engine/tokenizer/gen_unicode_lower.py          (writes both files)
         python3 engine/tokenizer/gen_unicode_lower.py --check  (fails if they are out of date)
@@ -347,7 +347,7 @@ def string_vector_lines(text: bytes, low: bytes) -> list[str]:
 
 def vectors_text(mapping, outcome_runs, strings, invalid) -> str:
     lines = header("Test vectors measured with Python's str.lower() for "
-                   "tests/unit/unicode_lower_test.cc.")
+                   "tests/engine/unicode_lower_test.cc.")
     single = sorted(c for c, low in mapping.items() if len(low) == 1)
     multi = sorted(c for c, low in mapping.items() if len(low) > 1)
     lines += [

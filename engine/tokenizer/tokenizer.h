@@ -4,7 +4,7 @@
 // Why not libsentencepiece: Debian's build embeds its own protobuf runtime, which aborts the
 // process when the server's protobuf (for gRPC) is loaded too. The encoder here implements the
 // SentencePiece BPE algorithm (highest-score adjacent merge first, leftmost on ties, byte
-// fallback for unknown characters) over the model's pieces; tests/unit check it against the
+// fallback for unknown characters) over the model's pieces; tests/engine check it against the
 // library on many strings.
 #pragma once
 

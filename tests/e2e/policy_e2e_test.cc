@@ -4,7 +4,7 @@
 // pictures of `vla-client episode --overlay_dir`.
 //
 // Kept short (5 steps per episode, one server per test) so that CI stays fast; the exactness of
-// reuse and the FLOPs of each plan are checked in process by tests/server/.
+// reuse and the FLOPs of each plan are checked in process by tests/episode/.
 #include <gtest/gtest.h>
 #include <signal.h>
 
@@ -116,7 +116,7 @@ void CheckEpisode(const std::string& policy, const ProcessResult& r) {
       EXPECT_GT(reused, 0) << "a static camera should let " << policy << " skip tokens";
     }
     // The plan's FLOPs: a full prefill exactly when nothing is skipped, less otherwise
-    // (tests/server/reuse_exactness_test.cc checks the exact count per plan).
+    // (tests/episode/reuse_exactness_test.cc checks the exact count per plan).
     if (reused == 0) {
       EXPECT_EQ(flops, full);
     } else {

@@ -38,7 +38,7 @@ class TestServer {
   // otherwise: the e2e tests compare tokens bit for bit across runs, modes and batches, which
   // the CPU reference guarantees; on CUDA such comparisons hold only up to bf16 rounding (the
   // verify-in-prefill rows go through the prefill's GEMMs, greedy's through the decode GEMV),
-  // and tests/ops checks the CUDA backend against the CPU one.
+  // and tests/engine/ops checks the CUDA backend against the CPU one.
   explicit TestServer(const std::string& tmp, std::vector<std::string> extra = {})
       : ready_file_(tmp + "/ready.json"),
         log_out_(tmp + "/server.out"),

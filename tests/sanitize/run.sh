@@ -5,10 +5,10 @@
 # turns a leak into a non-zero exit that the e2e tests check.
 #
 # Usage: tests/sanitize/run.sh asan|tsan [BUILD_DIR]   (default build-asan / build-tsan)
-#   asan: AddressSanitizer + LeakSanitizer + UBSan over every selection, unit, golden and server
-#         test but ReuseExactnessTest (bit-for-bit reuse against full recomputes: a third of the
-#         run's CPU alone, while its reuse paths also run in EngineWorkerTest's every-policy
-#         episodes), and the e2e suites below. Its build also holds the fuzz targets
+#   asan: AddressSanitizer + LeakSanitizer + UBSan over every selection, engine, tools, golden,
+#         episode, server and clients test but ReuseExactnessTest (bit-for-bit reuse against
+#         full recomputes: a third of the run's CPU alone, while its reuse paths also run in
+#         EngineWorkerTest's every-policy episodes), and the e2e suites below. Its build also holds the fuzz targets
 #         (tests/fuzz/run.sh reuses it).
 #   tsan: ThreadSanitizer over the engine worker's threaded tests (EngineWorker*: the engine
 #         thread, its queue, batching, callbacks on the reply thread and Stop, with client threads
@@ -19,7 +19,7 @@
 #         itself (callback tags set on one thread and run on another, its call refcounts) and our
 #         reactors' buffers, which only gRPC's completion queue orders. No suppression can tell
 #         those from a real race in code that runs under a gRPC callback, so the e2e suites run
-#         under ASan only; the selection, unit and golden tests run on one thread.
+#         under ASan only; the selection, engine and golden tests run on one thread.
 # E2E_SUITES (asan): the e2e suites of the server's own paths (unary and streaming RPCs,
 #   errors, retries, metrics, TLS and tokens, session metadata, malformed requests, --help).
 #   Left out, because a step costs 10-15x more CPU under a sanitizer: the suites that only
@@ -38,9 +38,9 @@ E2E_SUITES='^(ServerE2eTest|HardeningE2eTest|SecurityE2eTest|SessionMetadataE2eT
 # runs: "LABEL_REGEX TEST_REGEX [EXCLUDE_REGEX]", one ctest each.
 case $mode in
   asan)
-    targets=(vla_selection_tests vla_unit_tests vla_golden_tests vla_server_tests vla_e2e_tests
-             vla_tiny_model)
-    runs=("vla_selection_tests|vla_unit_tests|vla_golden_tests|vla_server_tests . ^ReuseExactnessTest\\."
+    targets=(vla_selection_tests vla_engine_tests vla_tools_tests vla_golden_tests vla_episode_tests
+             vla_server_tests vla_clients_tests vla_e2e_tests vla_tiny_model)
+    runs=("vla_selection_tests|vla_engine_tests|vla_tools_tests|vla_golden_tests|vla_episode_tests|vla_server_tests|vla_clients_tests . ^ReuseExactnessTest\\."
           "vla_e2e_tests $E2E_SUITES")
     ;;
   tsan)

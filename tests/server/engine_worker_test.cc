@@ -2,7 +2,7 @@
 // timestep, a step that fails in selection and a step the engine fails leave no stale state
 // behind, and every policy runs whole episodes.
 #include "server/engine_worker.h"
-#include "tests/server/synthetic_rgb_frame.h"
+#include "tests/common/synthetic_rgb_frame.h"
 
 #include <gtest/gtest.h>
 

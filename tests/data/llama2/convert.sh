@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Regenerates the vendored Llama-2 tokenizer of tests/unit/llama2_tokenizer_test.cc (and of the
+# Regenerates the vendored Llama-2 tokenizer of tests/engine/llama2_tokenizer_test.cc (and of the
 # golden cases' reference ids, tests/golden/make_golden.py) from the pinned npm package
 # llama-tokenizer-js 1.2.2. Only needed to change the vendored files: the tests read them from
 # the repository and need neither node nor a registry.

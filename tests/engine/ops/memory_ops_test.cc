@@ -10,7 +10,7 @@
 #include "absl/strings/str_cat.h"
 #include "engine/core/counter_rng.h"
 #include "engine/core/dtype.h"
-#include "tests/ops/op_test_util.h"
+#include "tests/engine/ops/op_test_util.h"
 
 namespace vla::ops_test {
 namespace {

@@ -17,7 +17,7 @@
 
 #include "engine/tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
-#include "tests/unit/scoped_temp_dir.h"
+#include "tests/common/scoped_temp_dir.h"
 
 namespace vla::checkpoint {
 namespace {

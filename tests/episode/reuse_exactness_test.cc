@@ -23,7 +23,7 @@
 #include "selection/flops.h"
 #include "selection/policy.h"
 #include "server/step_planner.h"
-#include "tests/server/synthetic_rgb_frame.h"
+#include "tests/common/synthetic_rgb_frame.h"
 
 namespace vla::server {
 namespace {

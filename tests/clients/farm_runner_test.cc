@@ -18,7 +18,7 @@
 #include "clients/farm_manifest.h"
 #include "clients/output_format.h"
 #include "clients/policy_client.h"
-#include "tests/unit/scoped_temp_dir.h"
+#include "tests/common/scoped_temp_dir.h"
 #include "vla/v1/policy.pb.h"
 
 namespace vla::clients {

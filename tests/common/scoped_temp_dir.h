@@ -1,5 +1,5 @@
 // A fresh directory under the system temp dir, named after the tag, the process and (inside a
-// running test) the test; removed with everything in it on destruction. Shared by the unit tests
+// running test) the test; removed with everything in it on destruction. Shared by the tests
 // that write checkpoints.
 #pragma once
 

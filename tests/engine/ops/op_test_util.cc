@@ -1,4 +1,4 @@
-#include "tests/ops/op_test_util.h"
+#include "tests/engine/ops/op_test_util.h"
 
 #include <algorithm>
 #include <cmath>

@@ -1,5 +1,5 @@
 // The embedded tiny model (VLA_DEFAULT_MODEL_DIR, written by the build) on the CUDA backend
-// against the CPU backend, and CUDA against itself where the CPU tests (tests/unit/
+// against the CPU backend, and CUDA against itself where the CPU tests (tests/engine/
 // model_batch_test.cc) show an equality: an empty plan is a null plan, reuse of an identical
 // frame is a full recompute, a batch of 3 is three single calls, and decode passes replayed from
 // captured CUDA graphs equal the same passes run op by op (bit for bit: the same kernels on the
@@ -35,7 +35,7 @@
 #include "engine/openvla/preprocess.h"
 #include "engine/openvla/reuse_plan.h"
 #include "gtest/gtest.h"
-#include "tests/ops/op_test_util.h"
+#include "tests/engine/ops/op_test_util.h"
 
 namespace vla::ops_test {
 namespace {

@@ -9,7 +9,7 @@
 
 #include "absl/strings/match.h"
 #include "engine/checkpoint/safetensors.h"
-#include "tests/unit/scoped_temp_dir.h"
+#include "tests/common/scoped_temp_dir.h"
 
 namespace vla {
 namespace {

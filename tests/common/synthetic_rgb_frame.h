@@ -1,5 +1,5 @@
 // The synthetic episode's frame (clients/synthetic_episode.h: static scene, moving gripper) as
-// the engine's RgbImage, for the server tests that drive the pipeline or the engine worker.
+// the engine's RgbImage, for the tests that drive the pipeline or the engine worker.
 #pragma once
 
 #include <opencv2/core.hpp>

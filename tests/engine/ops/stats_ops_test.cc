@@ -5,7 +5,7 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
-#include "tests/ops/op_test_util.h"
+#include "tests/engine/ops/op_test_util.h"
 
 namespace vla::ops_test {
 namespace {

@@ -22,7 +22,7 @@
 #include "engine/tokenizer/tokenizer.h"
 #include "engine/tools/lib/tiny_tokenizer.h"
 #include "gtest/gtest.h"
-#include "tests/unit/scoped_temp_dir.h"
+#include "tests/common/scoped_temp_dir.h"
 
 namespace vla::tools {
 namespace {
