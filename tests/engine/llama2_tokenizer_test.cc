@@ -1,5 +1,5 @@
 // Conformance of the tokenizer path with the real Llama-2 vocabulary: a Hugging Face
-// tokenizer.json converted by engine/tools/lib/hf_tokenizer_json.h must give exactly the prompt
+// tokenizer.json converted by tools/lib/hf_tokenizer_json.h must give exactly the prompt
 // ids of openvla-spec.md §5, the encodings of an independent JavaScript BPE, libsentencepiece's
 // encodings, and the prompt ids of every golden case (made by transformers' LlamaTokenizerFast).
 // The vocabulary is vendored in tests/data/llama2/ (PROVENANCE.md there); these tests never skip.
@@ -14,9 +14,9 @@
 
 #include "engine/checkpoint/safetensors.h"
 #include "engine/tokenizer/tokenizer.h"
-#include "engine/tools/lib/hf_tokenizer_json.h"
-#include "engine/tools/lib/sentencepiece_reference.h"
-#include "engine/tools/lib/tiny_tokenizer.h"
+#include "tools/lib/hf_tokenizer_json.h"
+#include "tools/lib/sentencepiece_reference.h"
+#include "tools/lib/tiny_tokenizer.h"
 #include "gtest/gtest.h"
 
 namespace vla::tools {

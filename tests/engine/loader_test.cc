@@ -12,7 +12,7 @@
 #include "engine/checkpoint/safetensors.h"
 #include "engine/checkpoint/safetensors_writer.h"
 #include "engine/openvla/model.h"
-#include "engine/tools/lib/tiny_model.h"
+#include "tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
 #include "tests/common/scoped_temp_dir.h"
 

@@ -12,7 +12,7 @@
 #include "engine/backend.h"
 #include "engine/openvla/pipeline.h"
 #include "engine/openvla/reuse_plan.h"
-#include "engine/tools/lib/tiny_model.h"
+#include "tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
 #include "tests/common/scoped_temp_dir.h"
 

@@ -7,7 +7,7 @@
 
 #include "engine/backend.h"
 #include "engine/openvla/pipeline.h"
-#include "engine/tools/lib/tiny_model.h"
+#include "tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
 #include "tests/common/scoped_temp_dir.h"
 

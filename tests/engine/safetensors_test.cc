@@ -15,7 +15,7 @@
 #include <string>
 #include <vector>
 
-#include "engine/tools/lib/tiny_model.h"
+#include "tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
 #include "tests/common/scoped_temp_dir.h"
 

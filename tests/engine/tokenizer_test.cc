@@ -1,5 +1,5 @@
 // vla::tokenizer::Tokenizer and the OpenVLA prompt builder on the tiny model's tokenizer
-// (engine/tools/lib/tiny_tokenizer.h), which has Llama-2's shape: BOS 1, byte fallback, a "▁"
+// (tools/lib/tiny_tokenizer.h), which has Llama-2's shape: BOS 1, byte fallback, a "▁"
 // piece, the action bins as the last 256 pieces.
 #include "engine/tokenizer/tokenizer.h"
 
@@ -9,9 +9,9 @@
 #include <string>
 #include <vector>
 
-#include "engine/tools/lib/sentencepiece_reference.h"
-#include "engine/tools/lib/tiny_model.h"
-#include "engine/tools/lib/tiny_tokenizer.h"
+#include "tools/lib/sentencepiece_reference.h"
+#include "tools/lib/tiny_model.h"
+#include "tools/lib/tiny_tokenizer.h"
 #include "gtest/gtest.h"
 
 namespace vla::tokenizer {

@@ -1,7 +1,7 @@
-// The tiny checkpoint generator (engine/tools/lib/tiny_model.h) and the safetensors writer it
+// The tiny checkpoint generator (tools/lib/tiny_model.h) and the safetensors writer it
 // uses: layout, exact tensor table, determinism, sharding, config.json contents. The files are
 // parsed here independently of the engine's reader.
-#include "engine/tools/lib/tiny_model.h"
+#include "tools/lib/tiny_model.h"
 
 #include <algorithm>
 #include <cmath>
@@ -20,7 +20,7 @@
 #include "engine/checkpoint/tensor_table.h"
 #include "engine/core/dtype.h"
 #include "engine/tokenizer/tokenizer.h"
-#include "engine/tools/lib/tiny_tokenizer.h"
+#include "tools/lib/tiny_tokenizer.h"
 #include "gtest/gtest.h"
 #include "tests/common/scoped_temp_dir.h"
 

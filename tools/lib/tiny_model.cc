@@ -1,4 +1,4 @@
-#include "engine/tools/lib/tiny_model.h"
+#include "tools/lib/tiny_model.h"
 
 #include <cmath>
 #include <cstdio>
@@ -16,7 +16,7 @@
 #include "engine/checkpoint/safetensors_writer.h"
 #include "engine/checkpoint/tensor_table.h"
 #include "engine/core/status_macros.h"
-#include "engine/tools/lib/tiny_tokenizer.h"
+#include "tools/lib/tiny_tokenizer.h"
 
 namespace vla::tools {
 namespace {

@@ -1,4 +1,4 @@
-#include "engine/tools/lib/sentencepiece_model_proto.h"
+#include "tools/lib/sentencepiece_model_proto.h"
 
 #include <cstdint>
 #include <cstring>

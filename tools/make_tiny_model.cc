@@ -1,6 +1,6 @@
 // vla-make-tiny-model --out DIR [--seed N] [--shards K]
 //
-// Writes the tiny random OpenVLA checkpoint (engine/tools/lib/tiny_model.h) to DIR. The build
+// Writes the tiny random OpenVLA checkpoint (tools/lib/tiny_model.h) to DIR. The build
 // runs it with --seed 0 to make the embedded default model.
 #include <cstdint>
 #include <iostream>
@@ -9,7 +9,7 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "engine/core/program_usage.h"
-#include "engine/tools/lib/tiny_model.h"
+#include "tools/lib/tiny_model.h"
 
 ABSL_FLAG(std::string, out, "", "output directory (created if needed)");
 ABSL_FLAG(uint64_t, seed, 0, "seed of the random weights");

@@ -1,7 +1,7 @@
 // vla-llama2-tokenizer-from-json --in tokenizer.json --out tokenizer.model
 //
 // Converts a Hugging Face tokenizer.json of a Llama-2 style BPE tokenizer into a SentencePiece
-// tokenizer.model (engine/tools/lib/hf_tokenizer_json.h), then checks that it loads.
+// tokenizer.model (tools/lib/hf_tokenizer_json.h), then checks that it loads.
 #include <fstream>
 #include <iostream>
 #include <sstream>
@@ -12,7 +12,7 @@
 #include "engine/checkpoint/safetensors_writer.h"
 #include "engine/core/program_usage.h"
 #include "engine/tokenizer/tokenizer.h"
-#include "engine/tools/lib/hf_tokenizer_json.h"
+#include "tools/lib/hf_tokenizer_json.h"
 
 ABSL_FLAG(std::string, in, "", "Hugging Face tokenizer.json");
 ABSL_FLAG(std::string, out, "", "SentencePiece model to write");

@@ -70,7 +70,7 @@
 #include "engine/openvla/pipeline.h"
 #include "engine/openvla/preprocess.h"
 #include "engine/openvla/reuse_plan.h"
-#include "engine/tools/lib/tiny_model.h"
+#include "tools/lib/tiny_model.h"
 #include "nlohmann/json.hpp"
 
 #if defined(VLA_TOOLS_HAVE_SELECTION)
@@ -855,7 +855,7 @@ int Main(int argc, char** argv) {
        device != "cpu" && absl::GetFlag(FLAGS_cuda_split_decode_attention)},
       {"cuda_tiled_attention", device != "cpu" && absl::GetFlag(FLAGS_cuda_tiled_attention)},
       {"card", card},
-      {"model", absl::GetFlag(FLAGS_tiny) ? "tiny (engine/tools/lib/tiny_model.h), random weights"
+      {"model", absl::GetFlag(FLAGS_tiny) ? "tiny (tools/lib/tiny_model.h), random weights"
                                           : "OpenVLA-7B shapes, random weights on the backend"},
       {"config",
        {{"dino", {{"embed_dim", cfg.dino.embed_dim}, {"blocks_run", cfg.dino.taken_block + 1}}},

@@ -1,4 +1,4 @@
-#include "engine/tools/lib/sentencepiece_reference.h"
+#include "tools/lib/sentencepiece_reference.h"
 
 // SentencePiece 0.1.97's header declares `namespace absl { using std::string_view; }`, which
 // clashes with Debian's Abseil (ABSL_OPTION_USE_STD_STRING_VIEW 0: absl::string_view is its own

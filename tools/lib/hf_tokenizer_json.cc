@@ -1,4 +1,4 @@
-#include "engine/tools/lib/hf_tokenizer_json.h"
+#include "tools/lib/hf_tokenizer_json.h"
 
 #include <map>
 #include <nlohmann/json.hpp>
@@ -6,7 +6,7 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
-#include "engine/tools/lib/sentencepiece_model_proto.h"
+#include "tools/lib/sentencepiece_model_proto.h"
 
 namespace vla::tools {
 namespace {

@@ -1,4 +1,4 @@
-#include "engine/tools/lib/tiny_tokenizer.h"
+#include "tools/lib/tiny_tokenizer.h"
 
 // SentencePiece's header declares `namespace absl { using std::string_view; }`, which clashes
 // with Debian's Abseil (see sentencepiece_reference.cc); its namespace is renamed for the include.
