@@ -23,20 +23,13 @@ namespace {
 
 using vla::v1::ReusePolicy;
 
-struct PolicyNameEntry {
-  absl::string_view name;
-  ReusePolicy policy;
-};
-constexpr PolicyNameEntry kPolicyNames[] = {
-    {"none", vla::v1::POLICY_NONE},
-    {"infoentropy", vla::v1::POLICY_INFOENTROPY},
-    {"visual_entropy", vla::v1::POLICY_VISUAL_ENTROPY},
-    {"attention_entropy", vla::v1::POLICY_ATTENTION_ENTROPY},
-    {"static_combined", vla::v1::POLICY_STATIC_COMBINED},
-    {"vla_cache", vla::v1::POLICY_VLA_CACHE},
-    {"fastv", vla::v1::POLICY_FASTV},
-    {"sparsevlm", vla::v1::POLICY_SPARSEVLM},
-};
+// The CLI's policy names are the vla.v1.ReusePolicy value names without POLICY_, in lower case
+// (POLICY_VLA_CACHE: "vla_cache"); POLICY_UNSPECIFIED is "default".
+constexpr absl::string_view kPolicyPrefix = "POLICY_";
+
+std::string CliPolicyName(const google::protobuf::EnumValueDescriptor& value) {
+  return absl::AsciiStrToLower(absl::StripPrefix(value.name(), kPolicyPrefix));
+}
 
 std::chrono::system_clock::time_point DeadlineAfter(absl::Duration d) {
   return std::chrono::system_clock::now() + absl::ToChronoMilliseconds(d);
@@ -95,20 +88,23 @@ absl::StatusOr<ReusePolicy> ParsePolicyName(absl::string_view name) {
   if (key.empty() || key == "default" || key == "unspecified") {
     return vla::v1::POLICY_UNSPECIFIED;
   }
-  for (const PolicyNameEntry& e : kPolicyNames) {
-    if (key == e.name) return e.policy;
-  }
+  const google::protobuf::EnumDescriptor* policies = vla::v1::ReusePolicy_descriptor();
   std::string known;
-  for (const PolicyNameEntry& e : kPolicyNames) absl::StrAppend(&known, " ", e.name);
+  for (int i = 0; i < policies->value_count(); ++i) {
+    const google::protobuf::EnumValueDescriptor& value = *policies->value(i);
+    if (value.number() == vla::v1::POLICY_UNSPECIFIED) continue;
+    if (key == CliPolicyName(value)) return static_cast<ReusePolicy>(value.number());
+    absl::StrAppend(&known, " ", CliPolicyName(value));
+  }
   return absl::InvalidArgumentError(
       absl::StrCat("unknown policy \"", name, "\"; known: default", known));
 }
 
 std::string PolicyName(ReusePolicy policy) {
   if (policy == vla::v1::POLICY_UNSPECIFIED) return "default";
-  for (const PolicyNameEntry& e : kPolicyNames) {
-    if (policy == e.policy) return std::string(e.name);
-  }
+  const google::protobuf::EnumValueDescriptor* value =
+      vla::v1::ReusePolicy_descriptor()->FindValueByNumber(policy);
+  if (value != nullptr) return CliPolicyName(*value);
   return absl::StrCat("unknown(", static_cast<int>(policy), ")");
 }
 

@@ -17,61 +17,51 @@ namespace {
 // This absl build's string_view is its own type; StrCat takes absl::string_view.
 absl::string_view Sv(std::string_view s) { return absl::string_view(s.data(), s.size()); }
 
-absl::Status OutOfRange(absl::string_view field, double value, double lo, double hi) {
-  return absl::InvalidArgumentError(
-      absl::StrCat("policy param ", field, " = ", value, " is outside [", lo, ", ", hi, "]"));
-}
+// ------------------------------------------------------------ checks of non-scalar params ----
 
-absl::Status CheckInt(absl::string_view field, int value, int lo, int hi) {
-  if (value < lo || value > hi) return OutOfRange(field, value, lo, hi);
-  return absl::OkStatus();
-}
-
-absl::Status CheckReal(absl::string_view field, double value, double lo, double hi) {
-  if (!(value >= lo && value <= hi)) return OutOfRange(field, value, lo, hi);  // NaN fails
-  return absl::OkStatus();
-}
-
-absl::Status CheckSplit(absl::string_view field, KSplit split) {
-  if (absl::Status s = CheckInt(absl::StrCat(field, ".k_vis"), split.k_vis, 0, kNumVisualTokens);
+absl::Status CheckSplit(std::string_view field, KSplit split) {
+  if (absl::Status s =
+          CheckParamRange(absl::StrCat(Sv(field), ".k_vis"), split.k_vis, 0, kNumVisualTokens);
       !s.ok()) {
     return s;
   }
-  return CheckInt(absl::StrCat(field, ".k_attn"), split.k_attn, 0, kNumVisualTokens);
+  return CheckParamRange(absl::StrCat(Sv(field), ".k_attn"), split.k_attn, 0, kNumVisualTokens);
 }
 
-absl::Status CheckLayerList(absl::string_view field, const std::vector<int>& layers) {
+absl::Status CheckLayerList(std::string_view field, const std::vector<int>& layers) {
   if (layers.empty()) {
-    return absl::InvalidArgumentError(absl::StrCat("policy param ", field, " is empty"));
+    return absl::InvalidArgumentError(absl::StrCat("policy param ", Sv(field), " is empty"));
   }
   for (std::size_t i = 0; i < layers.size(); ++i) {
     if (layers[i] < 0 || (i > 0 && layers[i] <= layers[i - 1])) {
       return absl::InvalidArgumentError(
-          absl::StrCat("policy param ", field, " = {", absl::StrJoin(layers, ", "),
+          absl::StrCat("policy param ", Sv(field), " = {", absl::StrJoin(layers, ", "),
                        "} must be non-negative and strictly increasing"));
     }
   }
   return absl::OkStatus();
 }
 
-// Fields read by every reuse policy: the static set and the reuse-layer rule.
-absl::Status CheckReuseCommon(const PolicyParams& p) {
-  if (absl::Status s = CheckReal("similarity_threshold", p.similarity_threshold, -1.0, 1.0);
-      !s.ok()) {
-    return s;
-  }
-  if (absl::Status s = CheckInt("max_static", p.max_static, 0, kNumVisualTokens); !s.ok()) {
-    return s;
-  }
-  if (!p.layer_adaptive) return CheckInt("reuse_start_layer", p.reuse_start_layer, 0, 1 << 20);
-  if (absl::Status s = CheckLayerList("pruning_layers", p.pruning_layers); !s.ok()) return s;
-  return CheckReal("growth_factor", p.growth_factor, 0.0, 1.0);
+absl::Status CheckNothing(const PolicyParams&) { return absl::OkStatus(); }
+
+// Every reuse policy: the layer-adaptive rule's layers.
+absl::Status CheckReuseLayers(const PolicyParams& p) {
+  return p.layer_adaptive ? CheckLayerList("pruning_layers", p.pruning_layers) : absl::OkStatus();
 }
 
-absl::Status CheckSchedule(const PolicyParams& p) {
-  if (absl::Status s = CheckInt("k1", p.k1, 0, kNumVisualTokens); !s.ok()) return s;
-  if (absl::Status s = CheckInt("k2", p.k2, 0, kNumVisualTokens); !s.ok()) return s;
-  return CheckInt("T", p.T, 1, 1 << 30);
+template <KSplit PolicyParams::*kSplit>
+absl::Status CheckFixedSplit(const PolicyParams& p, std::string_view field) {
+  if (absl::Status s = CheckSplit(field, p.*kSplit); !s.ok()) return s;
+  return CheckReuseLayers(p);
+}
+absl::Status CheckVisualSplit(const PolicyParams& p) {
+  return CheckFixedSplit<&PolicyParams::visual_entropy_split>(p, "visual_entropy_split");
+}
+absl::Status CheckAttentionSplit(const PolicyParams& p) {
+  return CheckFixedSplit<&PolicyParams::attention_entropy_split>(p, "attention_entropy_split");
+}
+absl::Status CheckStaticSplit(const PolicyParams& p) {
+  return CheckFixedSplit<&PolicyParams::static_combined_split>(p, "static_combined_split");
 }
 
 absl::Status CheckSparseVlm(const PolicyParams& p) {
@@ -82,10 +72,75 @@ absl::Status CheckSparseVlm(const PolicyParams& p) {
         " entries but sparsevlm_layers has ", p.sparsevlm_layers.size(), "; need one per layer"));
   }
   for (int k : p.sparsevlm_keep) {
-    if (absl::Status s = CheckInt("sparsevlm_keep[]", k, 0, kNumVisualTokens); !s.ok()) return s;
+    if (absl::Status s = CheckParamRange("sparsevlm_keep[]", k, 0, kNumVisualTokens); !s.ok()) {
+      return s;
+    }
   }
   return absl::OkStatus();
 }
+
+// ---------------------------------------------------------------------------- statistics ----
+
+StatisticsRequest NoStatistics(const PolicyParams&, int) { return {}; }
+
+// The InfoEntropy family: the all-layer mean when the attention part is used, and the
+// per-layer entropies of the layer-adaptive rule.
+StatisticsRequest EntropyStatistics(const PolicyParams& p, bool attention_used) {
+  StatisticsRequest req;
+  req.mean_text_to_vision = attention_used;
+  req.layer_entropies = p.layer_adaptive;
+  return req;
+}
+StatisticsRequest InfoEntropyStatistics(const PolicyParams& p, int) {
+  return EntropyStatistics(p, std::max(p.k1, p.k2) > 0);
+}
+StatisticsRequest VisualEntropyStatistics(const PolicyParams& p, int) {
+  return EntropyStatistics(p, p.visual_entropy_split.k_attn > 0);
+}
+StatisticsRequest AttentionEntropyStatistics(const PolicyParams& p, int) {
+  return EntropyStatistics(p, p.attention_entropy_split.k_attn > 0);
+}
+StatisticsRequest StaticCombinedStatistics(const PolicyParams& p, int) {
+  return EntropyStatistics(p, p.static_combined_split.k_attn > 0);
+}
+
+StatisticsRequest VlaCacheStatistics(const PolicyParams& p, int num_layers) {
+  StatisticsRequest req;
+  req.layer_entropies = p.layer_adaptive;
+  if (p.vla_cache_top_k > 0) {
+    req.layers.push_back(MapLayer(p.vla_cache_attention_layer, num_layers));
+  }
+  return req;
+}
+
+// FastV / SparseVLM: the decision layers' matrices, when they decide on the previous step.
+void AddPruneLayers(const PolicyParams& p, const std::vector<PruneStage>& stages,
+                    StatisticsRequest& req) {
+  switch (p.prune_attention) {
+    case PruneAttention::kCurrentStep:
+      return;  // decided in-step from plan.stages
+    case PruneAttention::kPreviousStep:
+      for (const PruneStage& s : stages) req.layers.push_back(s.decision_layer);
+      return;
+  }
+}
+StatisticsRequest FastVStatistics(const PolicyParams& p, int num_layers) {
+  StatisticsRequest req;
+  if (num_layers >= 2) {
+    AddPruneLayers(p, FastVStages(p.fastv_layer, p.fastv_ratio, num_layers), req);
+  }
+  return req;
+}
+StatisticsRequest SparseVlmStatistics(const PolicyParams& p, int num_layers) {
+  StatisticsRequest req;
+  req.input_embeddings = true;
+  if (num_layers >= 2) {
+    AddPruneLayers(p, SparseVlmStages(p.sparsevlm_layers, p.sparsevlm_keep, num_layers), req);
+  }
+  return req;
+}
+
+// --------------------------------------------------------------------------- reuse plans ----
 
 // Eq. 8 for the InfoEntropy family: Top_{k_vis}(visual entropy) U Top_{k_attn}(information).
 absl::StatusOr<std::vector<int>> EntropyImportant(PolicyKind kind, KSplit split,
@@ -134,7 +189,7 @@ absl::StatusOr<std::span<const float>> FindLayer(const StepInputs& in, int layer
 absl::StatusOr<std::vector<int>> VlaCacheImportant(const PolicyParams& p, const StepInputs& in) {
   if (p.vla_cache_top_k == 0) return std::vector<int>{};
   absl::StatusOr<std::span<const float>> m =
-      FindLayer(in, MapLayer(p.vla_cache_relevance_layer, in.num_layers), "vla_cache");
+      FindLayer(in, MapLayer(p.vla_cache_attention_layer, in.num_layers), "vla_cache");
   if (!m.ok()) return m.status();
   std::array<double, kNumVisualTokens> relevance{};
   for (int w = 0; w < in.num_text; ++w) {
@@ -164,7 +219,8 @@ absl::Status AssignReuseLayers(const PolicyParams& p, const StepInputs& in,
     if (!std::isfinite(e))
       return absl::InvalidArgumentError("layer_entropies has a non-finite value");
   }
-  const std::vector<double> ratios = LayerReuseRatios(in.layer_entropies, p.growth_factor);
+  const std::vector<double> ratios =
+      LayerReuseRatios(in.layer_entropies, p.vla_cache_growth_factor);
   std::vector<int> layers;
   for (int l : p.pruning_layers) layers.push_back(MapLayer(l, in.num_layers));
   AssignLayerAdaptiveReuse(reuse, ratios, layers, plan);
@@ -181,7 +237,7 @@ absl::StatusOr<TokenPlan> ReusePlan(const PolicyParams& p, const StepInputs& in,
       PatchSimilarity(in.prev_rgb, in.cur_rgb);
   if (!sim.ok()) return sim.status();
   PlanDiagnostics& diag = plan.diagnostics;
-  diag.static_set = StaticSet(*sim, p.similarity_threshold, p.max_static);
+  diag.static_set = StaticSet(*sim, p.similarity_threshold, p.max_static_tokens);
   absl::StatusOr<std::vector<int>> important = important_fn(diag);
   if (!important.ok()) return important.status();
   diag.important_set = *std::move(important);
@@ -196,6 +252,32 @@ absl::StatusOr<TokenPlan> ReusePlan(const PolicyParams& p, const StepInputs& in,
   if (absl::Status s = AssignReuseLayers(p, in, diag.reuse_set, plan); !s.ok()) return s;
   return plan;
 }
+
+// The InfoEntropy family with the split of this step.
+absl::StatusOr<TokenPlan> EntropyPlan(PolicyKind kind, KSplit split, const PolicyParams& p,
+                                      const StepInputs& in) {
+  return ReusePlan(p, in,
+                   [&](PlanDiagnostics& diag) { return EntropyImportant(kind, split, in, diag); });
+}
+
+absl::StatusOr<TokenPlan> FullPlan(const PolicyParams&, const StepInputs&) { return TokenPlan{}; }
+absl::StatusOr<TokenPlan> InfoEntropyPlan(const PolicyParams& p, const StepInputs& in) {
+  return EntropyPlan(PolicyKind::kInfoEntropy, Schedule(in.t, p.k1, p.k2, p.schedule_steps), p, in);
+}
+absl::StatusOr<TokenPlan> VisualEntropyPlan(const PolicyParams& p, const StepInputs& in) {
+  return EntropyPlan(PolicyKind::kVisualEntropy, p.visual_entropy_split, p, in);
+}
+absl::StatusOr<TokenPlan> AttentionEntropyPlan(const PolicyParams& p, const StepInputs& in) {
+  return EntropyPlan(PolicyKind::kAttentionEntropy, p.attention_entropy_split, p, in);
+}
+absl::StatusOr<TokenPlan> StaticCombinedPlan(const PolicyParams& p, const StepInputs& in) {
+  return EntropyPlan(PolicyKind::kStaticCombined, p.static_combined_split, p, in);
+}
+absl::StatusOr<TokenPlan> VlaCachePlan(const PolicyParams& p, const StepInputs& in) {
+  return ReusePlan(p, in, [&](PlanDiagnostics&) { return VlaCacheImportant(p, in); });
+}
+
+// --------------------------------------------------------------------------- prune plans ----
 
 // FastV / SparseVLM: stages for the engine, or (kPreviousStep) applied to last step's matrices.
 absl::StatusOr<TokenPlan> PrunePlan(PolicyKind kind, const PolicyParams& p, const StepInputs& in,
@@ -257,147 +339,106 @@ absl::StatusOr<std::vector<int>> Raters(const StepInputs& in) {
   return SparseVlmRaters(in.visual_embeds, in.text_embeds, in.num_text, in.hidden);
 }
 
+absl::StatusOr<TokenPlan> FastVPlan(const PolicyParams& p, const StepInputs& in) {
+  if (absl::Status s = CheckPruneInputs(PolicyKind::kFastV, in); !s.ok()) return s;
+  return PrunePlan(PolicyKind::kFastV, p, in,
+                   FastVStages(p.fastv_layer, p.fastv_ratio, in.num_layers), {in.num_text - 1});
+}
+
+absl::StatusOr<TokenPlan> SparseVlmPlan(const PolicyParams& p, const StepInputs& in) {
+  if (absl::Status s = CheckPruneInputs(PolicyKind::kSparseVlm, in); !s.ok()) return s;
+  std::vector<PruneStage> stages =
+      SparseVlmStages(p.sparsevlm_layers, p.sparsevlm_keep, in.num_layers);
+  switch (p.prune_attention) {
+    case PruneAttention::kCurrentStep:
+      if (in.visual_embeds.empty() && in.text_embeds.empty()) {
+        // The raters come from this step's input embeddings, which the engine has only
+        // inside the prefill: it calls ApplyInStepRaters before the first stage.
+        TokenPlan plan;
+        plan.stages = std::move(stages);
+        plan.raters_pending = true;
+        return plan;
+      }
+      break;
+    case PruneAttention::kPreviousStep:
+      if (in.t <= 0) return TokenPlan{};  // no previous step: full prefill
+      break;
+  }
+  absl::StatusOr<std::vector<int>> raters = Raters(in);
+  if (!raters.ok()) return raters.status();
+  return PrunePlan(PolicyKind::kSparseVlm, p, in, std::move(stages), *std::move(raters));
+}
+
+// ---------------------------------------------------------------------------- the table ----
+
+using F = PolicyFamily;
+using K = PolicyKind;
+constexpr PolicyRow kPolicies[] = {
+    {K::kNone, "none", "POLICY_NONE", F::kFull, &CheckNothing, &NoStatistics, &FullPlan},
+    {K::kInfoEntropy, "infoentropy", "POLICY_INFOENTROPY", F::kReuse, &CheckReuseLayers,
+     &InfoEntropyStatistics, &InfoEntropyPlan},
+    {K::kVisualEntropy, "visual_entropy", "POLICY_VISUAL_ENTROPY", F::kReuse, &CheckVisualSplit,
+     &VisualEntropyStatistics, &VisualEntropyPlan},
+    {K::kAttentionEntropy, "attention_entropy", "POLICY_ATTENTION_ENTROPY", F::kReuse,
+     &CheckAttentionSplit, &AttentionEntropyStatistics, &AttentionEntropyPlan},
+    {K::kStaticCombined, "static_combined", "POLICY_STATIC_COMBINED", F::kReuse, &CheckStaticSplit,
+     &StaticCombinedStatistics, &StaticCombinedPlan},
+    {K::kVlaCache, "vla_cache", "POLICY_VLA_CACHE", F::kReuse, &CheckReuseLayers,
+     &VlaCacheStatistics, &VlaCachePlan},
+    {K::kFastV, "fastv", "POLICY_FASTV", F::kPrune, &CheckNothing, &FastVStatistics, &FastVPlan},
+    {K::kSparseVlm, "sparsevlm", "POLICY_SPARSEVLM", F::kPrune, &CheckSparseVlm,
+     &SparseVlmStatistics, &SparseVlmPlan},
+};
+
+// One row per kind, in the enum's order (Policy indexes by the enum's value).
+constexpr bool RowsFollowTheEnum() {
+  if (std::size(kPolicies) != kAllPolicyKinds.size()) return false;
+  for (std::size_t i = 0; i < kAllPolicyKinds.size(); ++i) {
+    if (kPolicies[i].kind != kAllPolicyKinds[i] ||
+        static_cast<std::size_t>(kAllPolicyKinds[i]) != i) {
+      return false;
+    }
+  }
+  return true;
+}
+static_assert(RowsFollowTheEnum(), "kPolicies needs one row per PolicyKind, in enum order");
+
 }  // namespace
 
-std::string_view PolicyName(PolicyKind kind) {
-  switch (kind) {
-    case PolicyKind::kNone:
-      return "none";
-    case PolicyKind::kInfoEntropy:
-      return "infoentropy";
-    case PolicyKind::kVisualEntropy:
-      return "visual_entropy";
-    case PolicyKind::kAttentionEntropy:
-      return "attention_entropy";
-    case PolicyKind::kStaticCombined:
-      return "static_combined";
-    case PolicyKind::kVlaCache:
-      return "vla_cache";
-    case PolicyKind::kFastV:
-      return "fastv";
-    case PolicyKind::kSparseVlm:
-      return "sparsevlm";
-  }
-  return "unknown";  // not reached: the switch is exhaustive
-}
+const PolicyRow& Policy(PolicyKind kind) { return kPolicies[static_cast<std::size_t>(kind)]; }
+
+std::string_view PolicyName(PolicyKind kind) { return Policy(kind).name; }
 
 absl::StatusOr<PolicyKind> ParsePolicyKind(std::string_view name) {
   std::vector<std::string> names;
-  for (PolicyKind k : kAllPolicyKinds) {
-    if (PolicyName(k) == name) return k;
-    names.emplace_back(PolicyName(k));
+  for (const PolicyRow& row : kPolicies) {
+    if (row.name == name) return row.kind;
+    names.emplace_back(row.name);
   }
   return absl::InvalidArgumentError(absl::StrCat(
       "unknown policy \"", Sv(name), "\"; expected one of: ", absl::StrJoin(names, ", ")));
 }
 
-bool IsReusePolicy(PolicyKind kind) {
-  switch (kind) {
-    case PolicyKind::kInfoEntropy:
-    case PolicyKind::kVisualEntropy:
-    case PolicyKind::kAttentionEntropy:
-    case PolicyKind::kStaticCombined:
-    case PolicyKind::kVlaCache:
-      return true;
-    case PolicyKind::kNone:
-    case PolicyKind::kFastV:
-    case PolicyKind::kSparseVlm:
-      return false;
+absl::StatusOr<PolicyKind> PolicyKindFromWireName(std::string_view wire_name) {
+  for (const PolicyRow& row : kPolicies) {
+    if (row.wire_name == wire_name) return row.kind;
   }
-  return false;
+  return absl::NotFoundError(absl::StrCat("no policy is called ", Sv(wire_name), " on the wire"));
 }
 
+bool IsReusePolicy(PolicyKind kind) { return Policy(kind).family == PolicyFamily::kReuse; }
+
 absl::Status ValidatePolicyParams(PolicyKind kind, const PolicyParams& p) {
-  switch (kind) {
-    case PolicyKind::kNone:
-      return absl::OkStatus();
-    case PolicyKind::kInfoEntropy:
-      if (absl::Status s = CheckSchedule(p); !s.ok()) return s;
-      return CheckReuseCommon(p);
-    case PolicyKind::kVisualEntropy:
-      if (absl::Status s = CheckSplit("visual_entropy_split", p.visual_entropy_split); !s.ok()) {
-        return s;
-      }
-      return CheckReuseCommon(p);
-    case PolicyKind::kAttentionEntropy:
-      if (absl::Status s = CheckSplit("attention_entropy_split", p.attention_entropy_split);
-          !s.ok()) {
-        return s;
-      }
-      return CheckReuseCommon(p);
-    case PolicyKind::kStaticCombined:
-      if (absl::Status s = CheckSplit("static_combined_split", p.static_combined_split); !s.ok()) {
-        return s;
-      }
-      return CheckReuseCommon(p);
-    case PolicyKind::kVlaCache:
-      if (absl::Status s = CheckInt("vla_cache_top_k", p.vla_cache_top_k, 0, kNumVisualTokens);
-          !s.ok()) {
-        return s;
-      }
-      if (absl::Status s =
-              CheckInt("vla_cache_relevance_layer", p.vla_cache_relevance_layer, 0, 1 << 20);
-          !s.ok()) {
-        return s;
-      }
-      return CheckReuseCommon(p);
-    case PolicyKind::kFastV:
-      if (absl::Status s = CheckInt("fastv_k", p.fastv_k, 1, 1 << 20); !s.ok()) return s;
-      return CheckReal("fastv_drop_ratio", p.fastv_drop_ratio, 0.0, 1.0);
-    case PolicyKind::kSparseVlm:
-      return CheckSparseVlm(p);
+  for (const PolicyKnob& knob : PolicyKnobs()) {
+    if (knob.derived || !knob.ReadBy(kind, p)) continue;
+    if (absl::Status s = knob.CheckRange(knob.get(p)); !s.ok()) return s;
   }
-  return absl::InternalError("unhandled PolicyKind");
+  return Policy(kind).check(p);
 }
 
 StatisticsRequest RequiredStatistics(PolicyKind kind, const PolicyParams& p, int num_layers) {
-  StatisticsRequest req;
-  if (num_layers < 1) return req;
-  auto entropy_family = [&](bool attention_used) {
-    req.mean_text_to_vision = attention_used;
-    req.layer_entropies = p.layer_adaptive;
-  };
-  auto prune_layers = [&](const std::vector<PruneStage>& stages) {
-    switch (p.prune_attention) {
-      case PruneAttention::kCurrentStep:
-        return;  // decided in-step from plan.stages
-      case PruneAttention::kPreviousStep:
-        for (const PruneStage& s : stages) req.layers.push_back(s.decision_layer);
-        return;
-    }
-  };
-  switch (kind) {
-    case PolicyKind::kNone:
-      break;
-    case PolicyKind::kInfoEntropy:
-      entropy_family(std::max(p.k1, p.k2) > 0);
-      break;
-    case PolicyKind::kVisualEntropy:
-      entropy_family(p.visual_entropy_split.k_attn > 0);
-      break;
-    case PolicyKind::kAttentionEntropy:
-      entropy_family(p.attention_entropy_split.k_attn > 0);
-      break;
-    case PolicyKind::kStaticCombined:
-      entropy_family(p.static_combined_split.k_attn > 0);
-      break;
-    case PolicyKind::kVlaCache:
-      req.layer_entropies = p.layer_adaptive;
-      if (p.vla_cache_top_k > 0) {
-        req.layers.push_back(MapLayer(p.vla_cache_relevance_layer, num_layers));
-      }
-      break;
-    case PolicyKind::kFastV:
-      if (num_layers >= 2) prune_layers(FastVStages(p.fastv_k, p.fastv_drop_ratio, num_layers));
-      break;
-    case PolicyKind::kSparseVlm:
-      req.input_embeddings = true;
-      if (num_layers >= 2) {
-        prune_layers(SparseVlmStages(p.sparsevlm_layers, p.sparsevlm_keep, num_layers));
-      }
-      break;
-  }
-  return req;
+  if (num_layers < 1) return {};
+  return Policy(kind).statistics(p, num_layers);
 }
 
 std::vector<int> RequiredAttentionLayers(PolicyKind kind, const PolicyParams& params,
@@ -412,54 +453,7 @@ absl::StatusOr<TokenPlan> MakeTokenPlan(PolicyKind kind, const PolicyParams& p,
     return absl::InvalidArgumentError(
         absl::StrCat("StepInputs.num_layers must be >= 1, got ", in.num_layers));
   }
-  auto entropy = [&](KSplit split) {
-    return ReusePlan(p, in, [&, split](PlanDiagnostics& diag) {
-      return EntropyImportant(kind, split, in, diag);
-    });
-  };
-  switch (kind) {
-    case PolicyKind::kNone:
-      return TokenPlan{};
-    case PolicyKind::kInfoEntropy:
-      return entropy(Schedule(in.t, p.k1, p.k2, p.T));
-    case PolicyKind::kVisualEntropy:
-      return entropy(p.visual_entropy_split);
-    case PolicyKind::kAttentionEntropy:
-      return entropy(p.attention_entropy_split);
-    case PolicyKind::kStaticCombined:
-      return entropy(p.static_combined_split);
-    case PolicyKind::kVlaCache:
-      return ReusePlan(p, in, [&](PlanDiagnostics&) { return VlaCacheImportant(p, in); });
-    case PolicyKind::kFastV: {
-      if (absl::Status s = CheckPruneInputs(kind, in); !s.ok()) return s;
-      return PrunePlan(kind, p, in, FastVStages(p.fastv_k, p.fastv_drop_ratio, in.num_layers),
-                       {in.num_text - 1});
-    }
-    case PolicyKind::kSparseVlm: {
-      if (absl::Status s = CheckPruneInputs(kind, in); !s.ok()) return s;
-      std::vector<PruneStage> stages =
-          SparseVlmStages(p.sparsevlm_layers, p.sparsevlm_keep, in.num_layers);
-      switch (p.prune_attention) {
-        case PruneAttention::kCurrentStep:
-          if (in.visual_embeds.empty() && in.text_embeds.empty()) {
-            // The raters come from this step's input embeddings, which the engine has only
-            // inside the prefill: it calls ApplyInStepRaters before the first stage.
-            TokenPlan plan;
-            plan.stages = std::move(stages);
-            plan.raters_pending = true;
-            return plan;
-          }
-          break;
-        case PruneAttention::kPreviousStep:
-          if (in.t <= 0) return TokenPlan{};  // no previous step: full prefill
-          break;
-      }
-      absl::StatusOr<std::vector<int>> raters = Raters(in);
-      if (!raters.ok()) return raters.status();
-      return PrunePlan(kind, p, in, std::move(stages), *std::move(raters));
-    }
-  }
-  return absl::InternalError("unhandled PolicyKind");
+  return Policy(kind).plan(p, in);
 }
 
 }  // namespace vla::selection

@@ -1,7 +1,11 @@
 // Reuse and pruning policies: (frames, previous-step statistics, t, params) -> TokenPlan.
+//
+// Every policy kind is one row of one table (policy.cc): its name, its vla.v1.ReusePolicy
+// value's name, its family, the checks of its non-scalar parameters, the statistics it reads
+// from the previous step and its plan function. The functions below read that table; nothing
+// else switches on the kind.
 #pragma once
 
-#include <array>
 #include <cstdint>
 #include <span>
 #include <string_view>
@@ -9,97 +13,12 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "selection/policy_kind.h"
+#include "selection/policy_params.h"
 #include "selection/schedule.h"
 #include "selection/token_plan.h"
 
 namespace vla::selection {
-
-enum class PolicyKind {
-  kNone,              // full prefill every step
-  kInfoEntropy,       // VLA-InfoEntropy (Part A), eq. 7 schedule
-  kVisualEntropy,     // Table 2 ablation: visual entropy only (100, 0)
-  kAttentionEntropy,  // Table 2 ablation: attention information only (0, 100)
-  kStaticCombined,    // Table 2 ablation: fixed alpha = 0.5, (50, 50)
-  kVlaCache,          // VLA-Cache (Part B)
-  kFastV,             // FastV (C.1), in-step pruning
-  kSparseVlm,         // SparseVLM v1.5 without recycling (C.2), in-step pruning
-};
-
-inline constexpr std::array<PolicyKind, 8> kAllPolicyKinds = {
-    PolicyKind::kNone,           PolicyKind::kInfoEntropy,
-    PolicyKind::kVisualEntropy,  PolicyKind::kAttentionEntropy,
-    PolicyKind::kStaticCombined, PolicyKind::kVlaCache,
-    PolicyKind::kFastV,          PolicyKind::kSparseVlm};
-
-// "none", "infoentropy", "visual_entropy", "attention_entropy", "static_combined", "vla_cache",
-// "fastv", "sparsevlm".
-std::string_view PolicyName(PolicyKind kind);
-// Inverse of PolicyName (exact, lower case). Error names the accepted values.
-absl::StatusOr<PolicyKind> ParsePolicyKind(std::string_view name);
-
-// True for the policies that reuse cached K/V across steps (need a previous frame and t >= 1).
-bool IsReusePolicy(PolicyKind kind);
-
-// Order in which the layer-adaptive rule hands reuse layers to the reuse set.
-enum class ReuseOrder {
-  kIndexAscending,        // VLA-Cache's order (B.5): top image rows first
-  kSimilarityDescending,  // labelled deviation (A.9 item 12): most static first
-};
-
-// Where FastV / SparseVLM take the attention that ranks the tokens.
-enum class PruneAttention {
-  kCurrentStep,   // the papers: this step's prefill; the engine applies plan.stages in-step
-  kPreviousStep,  // deviation: the previous step's per-layer matrices; plan decided up front
-};
-
-// Defaults are the papers' settings (Part A.8/A.9, B.3-B.5, C.1, C.2).
-struct PolicyParams {
-  // Static set (B.3): cosine similarity >= threshold, at most max_static tokens.
-  float similarity_threshold = 0.996f;
-  int max_static = 130;
-
-  // InfoEntropy schedule (eq. 7).
-  int k1 = 40;
-  int k2 = 60;
-  int T = 100;
-  // Fixed splits of the Table 2 ablations (A.9 item 13).
-  KSplit visual_entropy_split{100, 0};
-  KSplit attention_entropy_split{0, 100};
-  KSplit static_combined_split{50, 50};
-
-  // VLA-Cache eviction (B.4): top-k by the previous step's text->vision attention at one layer.
-  int vla_cache_top_k = 120;
-  int vla_cache_relevance_layer = 15;
-
-  // Reuse layers, for every reuse policy (vla_cache and the InfoEntropy family, A.9 item 12).
-  // layer_adaptive = true (default, VLA-Cache's machinery B.5): layers 0-1 full, entropy-based
-  // ratios at pruning_layers with growth damping, running-max prefix of the reuse list.
-  // layer_adaptive = false: the whole reuse set is reused from reuse_start_layer on (2 keeps
-  // layers 0-1 full as VLA-Cache does; 0 is eq. 1 read literally).
-  bool layer_adaptive = true;
-  std::vector<int> pruning_layers = {2, 6, 9, 11};
-  double growth_factor = 0.55;
-  ReuseOrder reuse_order = ReuseOrder::kIndexAscending;
-  int reuse_start_layer = 2;
-
-  // FastV (C.1): decide on layer K-1's last-token attention, drop floor(R * 256) from layer K.
-  int fastv_k = 2;
-  double fastv_drop_ratio = 0.5;
-
-  // SparseVLM v1.5 (C.2): decide on the raters' attention at each layer, drop from layer + 1.
-  // Budgets: the mildest published schedule (300, 200, 110 kept of 576, the "192" setting)
-  // scaled by 256/576 and rounded: 133, 89, 49 kept of 256. Recycling (cluster-and-merge of the
-  // deleted tokens into new tokens) is not done: a TokenPlan keeps every position fixed, as the
-  // v2.0 mode does (original position ids, merging disabled).
-  std::vector<int> sparsevlm_layers = {2, 6, 15};
-  std::vector<int> sparsevlm_keep = {133, 89, 49};
-
-  PruneAttention prune_attention = PruneAttention::kCurrentStep;
-};
-
-// OK, or InvalidArgument naming the first bad field, its value and the allowed range. Only the
-// fields `kind` reads are checked.
-absl::Status ValidatePolicyParams(PolicyKind kind, const PolicyParams& params);
 
 // A per-layer head-mean text->vision matrix of the previous step's prefill.
 struct LayerAttention {
@@ -148,6 +67,45 @@ struct StatisticsRequest {
   bool input_embeddings = false;     // StepInputs::visual_embeds / text_embeds: kCurrentStep
                                      // this step's (in-step), kPreviousStep the last step's
 };
+
+enum class PolicyFamily {
+  kFull,   // computes every token (none)
+  kReuse,  // reuses cached K/V across steps: needs a previous frame and t >= 1
+  kPrune,  // drops tokens inside the step (FastV, SparseVLM)
+};
+
+// One row of the policy table.
+struct PolicyRow {
+  PolicyKind kind;
+  std::string_view name;       // flags, logs and metric labels: "vla_cache"
+  std::string_view wire_name;  // the name of its vla.v1.ReusePolicy value: "POLICY_VLA_CACHE"
+  PolicyFamily family;
+  // Checks of the parameters that are no scalar knob (splits, layer lists) this kind reads.
+  absl::Status (*check)(const PolicyParams& params);
+  StatisticsRequest (*statistics)(const PolicyParams& params, int num_layers);
+  // The plan; params valid and inputs.num_layers >= 1 (MakeTokenPlan checks both first).
+  absl::StatusOr<TokenPlan> (*plan)(const PolicyParams& params, const StepInputs& inputs);
+};
+
+// The row of `kind`.
+const PolicyRow& Policy(PolicyKind kind);
+
+// "none", "infoentropy", "visual_entropy", "attention_entropy", "static_combined", "vla_cache",
+// "fastv", "sparsevlm".
+std::string_view PolicyName(PolicyKind kind);
+// Inverse of PolicyName (exact, lower case). Error names the accepted values.
+absl::StatusOr<PolicyKind> ParsePolicyKind(std::string_view name);
+// The kind whose wire_name is `wire_name`, or NotFound.
+absl::StatusOr<PolicyKind> PolicyKindFromWireName(std::string_view wire_name);
+
+// True for the policies that reuse cached K/V across steps (need a previous frame and t >= 1).
+bool IsReusePolicy(PolicyKind kind);
+
+// OK, or InvalidArgument naming the first bad field, its value and the allowed range. Only the
+// fields `kind` reads are checked: the scalar knobs it reads (PolicyKnobs(), their one range
+// each), then its row's checks.
+absl::Status ValidatePolicyParams(PolicyKind kind, const PolicyParams& params);
+
 StatisticsRequest RequiredStatistics(PolicyKind kind, const PolicyParams& params, int num_layers);
 // The `layers` of RequiredStatistics.
 std::vector<int> RequiredAttentionLayers(PolicyKind kind, const PolicyParams& params,

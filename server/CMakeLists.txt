@@ -1,6 +1,6 @@
 # vla_server_lib: the gRPC service, engine worker, sessions, image checks and metrics.
 add_library(vla_server_lib STATIC
-  auth.cc engine_worker.cc image_decoder.cc reply_dispatcher.cc metrics.cc policy_service.cc session_history.cc
+  auth.cc engine_worker.cc image_decoder.cc reply_dispatcher.cc metrics.cc policy_service.cc proto_convert.cc session_history.cc
   step_planner.cc stream_reactor.cc)
 target_include_directories(vla_server_lib PUBLIC ${CMAKE_SOURCE_DIR})
 target_link_libraries(vla_server_lib

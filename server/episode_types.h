@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <map>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include "engine/openvla/pipeline.h"
@@ -23,18 +24,33 @@ struct EpisodeConfig {
   std::string owner;
   selection::PolicyKind policy = selection::PolicyKind::kInfoEntropy;
   selection::PolicyParams params;
-  int max_reuse_age = 0;    // 0: no cap
+  int max_reuse_age = 0;    // 0: no cap; range [0, kMaxReuseAgeMax]
   openvla::DecodeMode decode_mode = openvla::DecodeMode::kGreedy;
   int relaxed_bins = 9;     // kRelaxed's tolerance in action bins
 };
 
+// The staleness cap (EpisodeConfig::max_reuse_age, vla.v1.ReuseParams.max_reuse_age): the one
+// knob of an episode outside selection::PolicyParams, and its range [0, kMaxReuseAgeMax].
+inline constexpr std::string_view kMaxReuseAgeName = "max_reuse_age";
+inline constexpr double kMaxReuseAgeMax = 1e9;
+
+// One row per decode mode: its wire spelling (logs, metric labels; the vla.v1.DecodeMode value
+// is DECODE_MODE_ and the name in upper case).
+struct DecodeModeRow {
+  openvla::DecodeMode mode;
+  std::string_view name;
+};
+inline constexpr DecodeModeRow kDecodeModes[] = {
+    {openvla::DecodeMode::kGreedy, "greedy"},
+    {openvla::DecodeMode::kVerify, "verify"},
+    {openvla::DecodeMode::kVerifyInPrefill, "verify_in_prefill"},
+    {openvla::DecodeMode::kRelaxed, "relaxed"},
+};
+
 // The wire spelling of a decode mode, for logs and metric labels.
-inline const char* DecodeModeName(openvla::DecodeMode m) {
-  switch (m) {
-    case openvla::DecodeMode::kGreedy: return "greedy";
-    case openvla::DecodeMode::kVerify: return "verify";
-    case openvla::DecodeMode::kVerifyInPrefill: return "verify_in_prefill";
-    case openvla::DecodeMode::kRelaxed: return "relaxed";
+inline const char* DecodeModeName(openvla::DecodeMode mode) {
+  for (const DecodeModeRow& row : kDecodeModes) {
+    if (row.mode == mode) return row.name.data();
   }
   return "greedy";
 }

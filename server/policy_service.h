@@ -1,5 +1,5 @@
 // The gRPC PolicyService (callback API). Reactors validate and convert requests into plain
-// structs, decode images, submit to the EngineWorker and return without blocking; the worker's
+// structs (server/proto_convert.h), decode images, submit to the EngineWorker and return without blocking; the worker's
 // callbacks finish the RPCs. Protobuf types stop here.
 #pragma once
 
@@ -9,6 +9,7 @@
 #include "server/engine_worker.h"
 #include "server/image_decoder.h"
 #include "server/metrics.h"
+#include "server/proto_convert.h"
 #include "vla/v1/policy.grpc.pb.h"
 
 namespace vla::server {
@@ -68,24 +69,8 @@ class PolicyServiceImpl final : public vla::v1::PolicyService::CallbackService {
   Metrics* metrics_;
 };
 
-// A request whose string fields are not all UTF-8 reaches the service (the server's parsing
-// keeps such bytes: vla/v1/request_parsing.h) and is refused here: INVALID_ARGUMENT naming the
-// first such field ("session_id: not valid UTF-8 ..."). Every RPC checks this first.
-absl::Status CheckUtf8(const google::protobuf::Message& request);
-// The episode a StartEpisodeRequest asks for (`default_policy` when it names none), or
-// INVALID_ARGUMENT. PolicyServiceImpl::ToEpisodeConfig with the worker's default policy.
-absl::StatusOr<EpisodeConfig> ToEpisodeConfig(const vla::v1::StartEpisodeRequest& req,
-                                              selection::PolicyKind default_policy);
-
-// absl::Status → grpc::Status (same code, same message).
-grpc::Status ToGrpcStatus(const absl::Status& s);
 // Records the request metric and logs one line for a failed RPC.
 void FinishRpc(grpc::ServerUnaryReactor* reactor, const char* rpc, const absl::Status& s,
                Metrics* metrics);
-
-void FillStartResponse(const StartReply& r, vla::v1::StartEpisodeResponse* out);
-void FillStepResponse(const StepReply& r, vla::v1::StepResponse* out);
-void FillParams(selection::PolicyKind kind, const selection::PolicyParams& p, int max_reuse_age,
-                vla::v1::ReuseParams* out);
 
 }  // namespace vla::server

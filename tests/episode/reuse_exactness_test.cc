@@ -174,7 +174,7 @@ TEST_F(ReuseExactnessTest, ReuseOffIsAFullRecomputeBitForBit) {
   std::vector<EpisodeConfig> configs = {Config(PolicyKind::kNone)};
   for (PolicyKind k : kReusePolicies) {
     EpisodeConfig c = Config(k);
-    c.params.max_static = 0;  // no token is static: nothing may be reused
+    c.params.max_static_tokens = 0;  // no token is static: nothing may be reused
     configs.push_back(c);
   }
   for (const EpisodeConfig& c : configs) {

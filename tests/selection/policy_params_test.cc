@@ -1,5 +1,7 @@
 // Policy names, parameter defaults and validation, and the statistics each policy asks for.
+#include <set>
 #include <string>
+#include <string_view>
 
 #include "gmock/gmock.h"
 #include "gtest/gtest.h"
@@ -37,19 +39,19 @@ TEST(PolicyParamsTest, DefaultsAreThePapers) {
   const PolicyParams p;
   EXPECT_EQ(p.k1, 40);
   EXPECT_EQ(p.k2, 60);
-  EXPECT_EQ(p.T, 100);
+  EXPECT_EQ(p.schedule_steps, 100);
   EXPECT_FLOAT_EQ(p.similarity_threshold, 0.996f);
-  EXPECT_EQ(p.max_static, 130);
+  EXPECT_EQ(p.max_static_tokens, 130);
   EXPECT_EQ(p.visual_entropy_split, (KSplit{100, 0}));
   EXPECT_EQ(p.attention_entropy_split, (KSplit{0, 100}));
   EXPECT_EQ(p.static_combined_split, (KSplit{50, 50}));
   EXPECT_EQ(p.vla_cache_top_k, 120);
-  EXPECT_EQ(p.vla_cache_relevance_layer, 15);
+  EXPECT_EQ(p.vla_cache_attention_layer, 15);
   EXPECT_THAT(p.pruning_layers, ElementsAre(2, 6, 9, 11));
-  EXPECT_DOUBLE_EQ(p.growth_factor, 0.55);
+  EXPECT_DOUBLE_EQ(p.vla_cache_growth_factor, 0.55);
   EXPECT_TRUE(p.layer_adaptive);
-  EXPECT_EQ(p.fastv_k, 2);
-  EXPECT_DOUBLE_EQ(p.fastv_drop_ratio, 0.5);
+  EXPECT_EQ(p.fastv_layer, 2);
+  EXPECT_DOUBLE_EQ(p.fastv_ratio, 0.5);
   EXPECT_THAT(p.sparsevlm_layers, ElementsAre(2, 6, 15));
   EXPECT_THAT(p.sparsevlm_keep, ElementsAre(133, 89, 49));  // round(256/576 * {300,200,110})
   for (PolicyKind k : kAllPolicyKinds) {
@@ -70,15 +72,15 @@ TEST(ValidatePolicyParamsTest, NamesTheBadField) {
   ExpectInvalid(PolicyKind::kInfoEntropy, p, "k1 = -1 is outside [0, 256]");
   EXPECT_TRUE(ValidatePolicyParams(PolicyKind::kFastV, p).ok());  // FastV does not read k1
   p = {};
-  p.T = 0;
-  ExpectInvalid(PolicyKind::kInfoEntropy, p, "T = 0");
+  p.schedule_steps = 0;
+  ExpectInvalid(PolicyKind::kInfoEntropy, p, "schedule_steps = 0");
   EXPECT_TRUE(ValidatePolicyParams(PolicyKind::kNone, p).ok());
   p = {};
   p.similarity_threshold = NAN;
   ExpectInvalid(PolicyKind::kVlaCache, p, "similarity_threshold");
   p = {};
-  p.max_static = 300;
-  ExpectInvalid(PolicyKind::kStaticCombined, p, "max_static = 300");
+  p.max_static_tokens = 300;
+  ExpectInvalid(PolicyKind::kStaticCombined, p, "max_static_tokens = 300");
   p = {};
   p.pruning_layers = {6, 2};
   ExpectInvalid(PolicyKind::kVlaCache, p,
@@ -89,8 +91,8 @@ TEST(ValidatePolicyParamsTest, NamesTheBadField) {
   p.reuse_start_layer = -1;
   ExpectInvalid(PolicyKind::kInfoEntropy, p, "reuse_start_layer = -1");
   p = {};
-  p.growth_factor = 1.5;
-  ExpectInvalid(PolicyKind::kAttentionEntropy, p, "growth_factor = 1.5");
+  p.vla_cache_growth_factor = 1.5;
+  ExpectInvalid(PolicyKind::kAttentionEntropy, p, "vla_cache_growth_factor = 1.5");
   p = {};
   p.visual_entropy_split = {300, 0};
   ExpectInvalid(PolicyKind::kVisualEntropy, p, "visual_entropy_split.k_vis = 300");
@@ -101,11 +103,11 @@ TEST(ValidatePolicyParamsTest, NamesTheBadField) {
   p.vla_cache_top_k = -1;
   ExpectInvalid(PolicyKind::kVlaCache, p, "vla_cache_top_k = -1");
   p = {};
-  p.fastv_k = 0;
-  ExpectInvalid(PolicyKind::kFastV, p, "fastv_k = 0");
+  p.fastv_layer = 0;
+  ExpectInvalid(PolicyKind::kFastV, p, "fastv_layer = 0");
   p = {};
-  p.fastv_drop_ratio = 1.5;
-  ExpectInvalid(PolicyKind::kFastV, p, "fastv_drop_ratio = 1.5");
+  p.fastv_ratio = 1.5;
+  ExpectInvalid(PolicyKind::kFastV, p, "fastv_ratio = 1.5");
   p = {};
   p.sparsevlm_keep = {100, 50};
   ExpectInvalid(PolicyKind::kSparseVlm, p,
@@ -121,7 +123,7 @@ TEST(ValidatePolicyParamsTest, NamesTheBadField) {
 
 TEST(ValidatePolicyParamsTest, MakeTokenPlanRejectsBadParamsAndInputs) {
   PolicyParams p;
-  p.T = -4;
+  p.schedule_steps = -4;
   StepInputs in;
   in.num_layers = 32;
   EXPECT_EQ(MakeTokenPlan(PolicyKind::kInfoEntropy, p, in).status().code(),
@@ -160,6 +162,79 @@ TEST(RequiredStatisticsTest, PerPolicy) {
   EXPECT_THAT(RequiredAttentionLayers(PolicyKind::kFastV, p, 32), ElementsAre(1));
   EXPECT_THAT(RequiredAttentionLayers(PolicyKind::kSparseVlm, p, 32), ElementsAre(2, 6, 15));
   EXPECT_THAT(RequiredAttentionLayers(PolicyKind::kSparseVlm, p, 4), ElementsAre(2));
+}
+
+TEST(PolicyTableTest, OneRowPerKindWithDistinctNames) {
+  std::set<std::string_view> names, wire_names;
+  for (PolicyKind k : kAllPolicyKinds) {
+    const PolicyRow& row = Policy(k);
+    EXPECT_EQ(row.kind, k);
+    EXPECT_TRUE(names.insert(row.name).second) << row.name;
+    EXPECT_TRUE(wire_names.insert(row.wire_name).second) << row.wire_name;
+    EXPECT_EQ(row.wire_name.substr(0, 7), "POLICY_") << row.wire_name;
+    absl::StatusOr<PolicyKind> back = PolicyKindFromWireName(row.wire_name);
+    ASSERT_TRUE(back.ok()) << back.status();
+    EXPECT_EQ(*back, k);
+    EXPECT_EQ(IsReusePolicy(k), row.family == PolicyFamily::kReuse) << row.name;
+    EXPECT_EQ(IsReusePolicy(k), kReusePolicies.contains(k)) << row.name;
+  }
+  EXPECT_EQ(PolicyKindFromWireName("POLICY_UNSPECIFIED").status().code(),
+            absl::StatusCode::kNotFound);
+  EXPECT_EQ(Policy(PolicyKind::kFastV).family, PolicyFamily::kPrune);
+  EXPECT_EQ(Policy(PolicyKind::kNone).family, PolicyFamily::kFull);
+}
+
+TEST(PolicyKnobTest, EveryKnobIsFoundByNameAndItsDefaultIsInRange) {
+  const PolicyParams defaults;
+  std::set<std::string_view> names;
+  for (const PolicyKnob& knob : PolicyKnobs()) {
+    EXPECT_TRUE(names.insert(knob.name).second) << knob.name;
+    EXPECT_EQ(FindPolicyKnob(knob.name), &knob);
+    EXPECT_LE(knob.min, knob.max) << knob.name;
+    EXPECT_TRUE(knob.CheckRange(knob.get(defaults)).ok()) << knob.name;
+  }
+  EXPECT_EQ(FindPolicyKnob("T"), nullptr);
+  EXPECT_EQ(FindPolicyKnob("max_reuse_age"), nullptr);  // the episode's, not a policy's
+}
+
+TEST(PolicyKnobTest, MemberKnobsReadAndWriteTheirMember) {
+  PolicyParams p;
+  FindPolicyKnob("schedule_steps")->set(p, 10);
+  EXPECT_EQ(p.schedule_steps, 10);
+  FindPolicyKnob("similarity_threshold")->set(p, 0.99);
+  EXPECT_FLOAT_EQ(p.similarity_threshold, 0.99f);
+  FindPolicyKnob("fastv_ratio")->set(p, 0.25);
+  EXPECT_DOUBLE_EQ(FindPolicyKnob("fastv_ratio")->get(p), 0.25);
+  EXPECT_FALSE(FindPolicyKnob("reuse_start_layer")->on_wire);
+}
+
+TEST(PolicyKnobTest, DerivedKnobsSetTheFieldsBehindThem) {
+  PolicyParams p;
+  const PolicyKnob* alpha = FindPolicyKnob("static_alpha");
+  EXPECT_DOUBLE_EQ(alpha->get(p), 0.5);
+  alpha->set(p, 0.25);  // the split's total (100) kept
+  EXPECT_EQ(p.static_combined_split, (KSplit{25, 75}));
+  const PolicyKnob* keep = FindPolicyKnob("sparsevlm_keep_tokens");
+  EXPECT_DOUBLE_EQ(keep->get(p), 49);
+  keep->set(p, 98);  // the schedule scaled by 2, each stage clamped to [1, 256]
+  EXPECT_THAT(p.sparsevlm_keep, ElementsAre(256, 178, 98));
+  const PolicyKnob* previous = FindPolicyKnob("prune_previous_step");
+  previous->set(p, 1);
+  EXPECT_EQ(p.prune_attention, PruneAttention::kPreviousStep);
+  EXPECT_DOUBLE_EQ(previous->get(p), 1);
+}
+
+TEST(PolicyKnobTest, ValidationUsesTheKnobsRange) {
+  PolicyParams p;
+  p.similarity_threshold = 0;  // the range is (0, 1]: [1e-9, 1]
+  ExpectInvalid(PolicyKind::kVlaCache, p, "similarity_threshold = 0 is outside [1e-09, 1]");
+  EXPECT_TRUE(ValidatePolicyParams(PolicyKind::kFastV, p).ok());  // FastV does not read it
+  p = {};
+  p.layer_adaptive = false;
+  p.vla_cache_growth_factor = 2;  // read only by the layer-adaptive rule
+  EXPECT_TRUE(ValidatePolicyParams(PolicyKind::kInfoEntropy, p).ok());
+  p.layer_adaptive = true;
+  ExpectInvalid(PolicyKind::kInfoEntropy, p, "vla_cache_growth_factor = 2");
 }
 
 }  // namespace
