@@ -25,6 +25,7 @@ set(VLA_DEFAULT_MODEL_DIR "${CMAKE_BINARY_DIR}/models/openvla-tiny")
 
 add_subdirectory(selection)
 add_subdirectory(engine)
+add_subdirectory(episode)
 add_subdirectory(tools)
 if(VLA_BUILD_SERVER)
   add_subdirectory(proto)

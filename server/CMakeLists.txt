@@ -1,10 +1,11 @@
-# vla_server_lib: the gRPC service, engine worker, sessions, image checks and metrics.
+# vla_server_lib: the gRPC transport (service, reactors, wire conversions, auth, image checks),
+# the engine worker (queue, batching, engine thread, replies) and the metrics.
 add_library(vla_server_lib STATIC
-  auth.cc engine_worker.cc image_decoder.cc reply_dispatcher.cc metrics.cc policy_service.cc proto_convert.cc session_history.cc
-  step_planner.cc stream_reactor.cc)
+  auth.cc engine_worker.cc image_decoder.cc reply_dispatcher.cc metrics.cc policy_service.cc
+  proto_convert.cc stream_reactor.cc)
 target_include_directories(vla_server_lib PUBLIC ${CMAKE_SOURCE_DIR})
 target_link_libraries(vla_server_lib
-  PUBLIC vla_proto vla_engine vla_selection vla_opencv PkgConfig::GRPCPP
+  PUBLIC vla_proto vla_episode vla_engine vla_selection vla_opencv PkgConfig::GRPCPP
          prometheus-cpp::core OpenSSL::Crypto absl::status absl::statusor absl::strings)
 target_compile_options(vla_server_lib PRIVATE -Wall -Wextra -Wno-unused-parameter)
 

@@ -1,6 +1,7 @@
-// The engine thread: owns the Pipeline (and so the backend) and every session's state. gRPC
-// reactors submit jobs with a completion callback and return at once; the worker batches the
-// Steps that are waiting (distinct sessions, up to max_batch) into one Pipeline::Step.
+// The engine thread: owns the Pipeline (and so the backend) and the episode table
+// (episode/episodes.h). Transports submit jobs with a completion callback and return at once;
+// the worker batches the Steps that are waiting (distinct sessions, up to max_batch) into one
+// Episodes::Step, which runs one Pipeline::Step.
 //
 // Callbacks run on the worker's reply thread (ReplyDispatcher: in the order the engine finished
 // the jobs, so the engine thread never waits on a send; WorkerOptions::reply_thread false: on
@@ -11,7 +12,6 @@
 #include <condition_variable>
 #include <deque>
 #include <functional>
-#include <map>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -20,12 +20,20 @@
 
 #include "absl/status/statusor.h"
 #include "engine/openvla/pipeline.h"
-#include "server/episode_types.h"
+#include "episode/episode_types.h"
+#include "episode/episodes.h"
 #include "server/metrics.h"
 #include "server/reply_dispatcher.h"
-#include "server/session_history.h"
 
 namespace vla::server {
+
+// The episode layer's request and reply types, as the transports name them.
+using episode::EndReply;
+using episode::EpisodeConfig;
+using episode::IsValidSessionId;
+using episode::NewSessionId;
+using episode::StartReply;
+using episode::StepReply;
 
 struct WorkerOptions {
   int max_batch = 8;
@@ -33,7 +41,7 @@ struct WorkerOptions {
   int max_sessions = 1024;
   selection::PolicyKind default_policy = selection::PolicyKind::kInfoEntropy;
   // How many expired or ended session ids are remembered (the newest), so that a call on one
-  // says "expired" / "has ended" rather than "unknown session" (server/session_history.h).
+  // says "expired" / "has ended" rather than "unknown session" (episode/session_history.h).
   int remembered_sessions = 4096;
   // Completion callbacks on a thread of their own (reply_dispatcher.h) rather than the engine's.
   bool reply_thread = true;
@@ -45,7 +53,8 @@ class EngineWorker {
   template <typename T>
   using Callback = std::function<void(absl::StatusOr<T>)>;
 
-  EngineWorker(WorkerOptions options, std::unique_ptr<openvla::Pipeline> pipeline, Metrics* metrics);
+  EngineWorker(WorkerOptions options, std::unique_ptr<openvla::Pipeline> pipeline,
+               Metrics* metrics);
   ~EngineWorker();  // stops the thread; pending jobs get UNAVAILABLE
 
   const openvla::ModelInfo& model_info() const { return pipeline_->info(); }
@@ -67,19 +76,16 @@ class EngineWorker {
   void SubmitEnd(std::string session_id, Callback<EndReply> done, std::string owner = "");
 
  private:
-  struct SessionRecord;
   struct Job;
   void Run();
   void Enqueue(std::unique_ptr<Job> job);
+  // Runs the queued jobs: Start and End in arrival order; consecutive Steps of distinct
+  // sessions as one batch.
   void Process(std::deque<std::unique_ptr<Job>>& jobs);
   void RunStart(Job& job);
   void RunEnd(Job& job);
-  void RunSteps(std::vector<Job*>& steps);
-  // The live session `id` if `owner` started it. Else, to the identity that owned it, a
-  // remembered expired id answers NOT_FOUND "session ... expired" and an ended one
-  // FAILED_PRECONDITION "session ... has ended"; anything else (an unknown or forgotten id,
-  // another identity's session) NOT_FOUND "unknown session ...". Called on the engine thread.
-  absl::StatusOr<SessionRecord*> FindSession(const std::string& id, const std::string& owner);
+  void RunSteps(std::vector<std::unique_ptr<Job>>& steps);
+  void ObserveStep(const episode::StepOutcome& outcome);
   void Expire();
   void UpdateGauges();
 
@@ -101,22 +107,7 @@ class EngineWorker {
   std::deque<std::unique_ptr<Job>> queue_;
   bool stopping_ = false;
   std::thread thread_;
-  // Engine-thread state.
-  std::map<std::string, std::unique_ptr<SessionRecord>> sessions_;
-  SessionHistory gone_;  // recently expired or ended ids, for the messages
-  // Input embeddings captured during the running Pipeline::Step, one entry per batch item
-  // (empty when no item wants them).
-  struct EmbedCapture {
-    bool want = false;
-    int prompt_length = 0;
-    int rows = 0;  // rows of the item in the prefill's input (prompt + any draft)
-    std::vector<float> visual, text;
-  };
-  std::vector<EmbedCapture> embed_capture_;
+  episode::Episodes episodes_;  // engine-thread state
 };
-
-// 32 lowercase hex characters from a cryptographically seeded generator.
-std::string NewSessionId();
-bool IsValidSessionId(const std::string& id);
 
 }  // namespace vla::server

@@ -56,8 +56,8 @@ absl::Status ApplyParams(const pb::ReuseParams& in, selection::PolicyParams* par
     if (!in.GetReflection()->HasField(in, field)) continue;
     const double value = FieldValue(in, field);
     absl::Status s;
-    if (field->name() == kMaxReuseAgeName) {
-      s = selection::CheckParamRange(kMaxReuseAgeName, value, 0, kMaxReuseAgeMax);
+    if (field->name() == episode::kMaxReuseAgeName) {
+      s = selection::CheckParamRange(episode::kMaxReuseAgeName, value, 0, episode::kMaxReuseAgeMax);
       if (s.ok()) *max_reuse_age = static_cast<int>(value);
     } else if (const selection::PolicyKnob* knob = selection::FindPolicyKnob(field->name());
                knob != nullptr && knob->on_wire) {
@@ -89,7 +89,7 @@ std::string DecodeModeWireName(std::string_view name) {
 
 absl::StatusOr<openvla::DecodeMode> FromProto(pb::DecodeMode mode) {
   if (mode == pb::DECODE_MODE_UNSPECIFIED) return openvla::DecodeMode::kGreedy;
-  for (const DecodeModeRow& row : kDecodeModes) {
+  for (const episode::DecodeModeRow& row : episode::kDecodeModes) {
     if (pb::DecodeMode_Name(mode) == DecodeModeWireName(row.name)) return row.mode;
   }
   return absl::InvalidArgumentError(
@@ -105,9 +105,9 @@ absl::Status CheckUtf8(const google::protobuf::Message& request) {
       absl::StrCat(field, ": not valid UTF-8 (every string field must be UTF-8)"));
 }
 
-absl::StatusOr<EpisodeConfig> ToEpisodeConfig(const pb::StartEpisodeRequest& req,
-                                              selection::PolicyKind default_policy) {
-  EpisodeConfig c;
+absl::StatusOr<episode::EpisodeConfig> ToEpisodeConfig(const pb::StartEpisodeRequest& req,
+                                                       selection::PolicyKind default_policy) {
+  episode::EpisodeConfig c;
   c.instruction = req.instruction();
   c.unnorm_key = req.unnorm_key();
   c.session_id = req.session_id();
@@ -136,7 +136,7 @@ pb::ReusePolicy ToProto(selection::PolicyKind kind) {
 
 pb::DecodeMode ToProto(openvla::DecodeMode mode) {
   pb::DecodeMode value = pb::DECODE_MODE_UNSPECIFIED;
-  pb::DecodeMode_Parse(DecodeModeWireName(DecodeModeName(mode)), &value);
+  pb::DecodeMode_Parse(DecodeModeWireName(episode::DecodeModeName(mode)), &value);
   return value;
 }
 
@@ -148,7 +148,7 @@ void FillParams(const selection::PolicyParams& params, int max_reuse_age, pb::Re
   const google::protobuf::Descriptor* desc = out->GetDescriptor();
   for (int i = 0; i < desc->field_count(); ++i) {
     const FieldDescriptor* field = desc->field(i);
-    if (field->name() == kMaxReuseAgeName) {
+    if (field->name() == episode::kMaxReuseAgeName) {
       SetField(out, field, max_reuse_age);
     } else if (const selection::PolicyKnob* knob = selection::FindPolicyKnob(field->name());
                knob != nullptr) {
@@ -157,7 +157,7 @@ void FillParams(const selection::PolicyParams& params, int max_reuse_age, pb::Re
   }
 }
 
-void FillStartResponse(const StartReply& r, pb::StartEpisodeResponse* out) {
+void FillStartResponse(const episode::StartReply& r, pb::StartEpisodeResponse* out) {
   out->set_session_id(r.session_id);
   out->set_prompt_length(r.prompt_length);
   out->set_text_tokens(r.text_tokens);
@@ -168,7 +168,7 @@ void FillStartResponse(const StartReply& r, pb::StartEpisodeResponse* out) {
   out->set_decode_mode(ToProto(r.decode_mode));
 }
 
-void FillStepResponse(const StepReply& r, pb::StepResponse* out) {
+void FillStepResponse(const episode::StepReply& r, pb::StepResponse* out) {
   for (float a : r.action) out->add_action(a);
   for (int t : r.tokens) out->add_tokens(t);
   out->set_timestep(r.timestep);
@@ -189,7 +189,7 @@ void FillStepResponse(const StepReply& r, pb::StepResponse* out) {
   for (int i : r.static_indices) out->add_static_token_indices(i);
 }
 
-void FillEndResponse(const EndReply& r, pb::EndEpisodeResponse* out) {
+void FillEndResponse(const episode::EndReply& r, pb::EndEpisodeResponse* out) {
   out->set_session_id(r.session_id);
   out->set_steps(r.steps);
   out->set_mean_reuse_ratio(r.mean_reuse_ratio);

@@ -1,4 +1,4 @@
-// vla.v1 messages <-> the episode layer's plain structs (server/episode_types.h). Protobuf
+// vla.v1 messages <-> the episode layer's plain structs (episode/episode_types.h). Protobuf
 // types stop here and in the reactors: nothing below server/ sees one.
 #pragma once
 
@@ -6,8 +6,8 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "episode/episode_types.h"
 #include "selection/policy.h"
-#include "server/episode_types.h"
 #include "vla/v1/policy.pb.h"
 
 namespace vla::server {
@@ -20,8 +20,8 @@ absl::Status CheckUtf8(const google::protobuf::Message& request);
 // The episode a StartEpisodeRequest asks for (`default_policy` when it names none), or
 // INVALID_ARGUMENT. ReuseParams fields go through their knobs (selection::PolicyKnobs() and
 // max_reuse_age), each range-checked once.
-absl::StatusOr<EpisodeConfig> ToEpisodeConfig(const vla::v1::StartEpisodeRequest& req,
-                                              selection::PolicyKind default_policy);
+absl::StatusOr<episode::EpisodeConfig> ToEpisodeConfig(const vla::v1::StartEpisodeRequest& req,
+                                                       selection::PolicyKind default_policy);
 
 vla::v1::ReusePolicy ToProto(selection::PolicyKind kind);
 vla::v1::DecodeMode ToProto(openvla::DecodeMode mode);
@@ -32,8 +32,8 @@ grpc::Status ToGrpcStatus(const absl::Status& s);
 // Every ReuseParams field from `params` (and max_reuse_age): the parameters in use.
 void FillParams(const selection::PolicyParams& params, int max_reuse_age,
                 vla::v1::ReuseParams* out);
-void FillStartResponse(const StartReply& r, vla::v1::StartEpisodeResponse* out);
-void FillStepResponse(const StepReply& r, vla::v1::StepResponse* out);
-void FillEndResponse(const EndReply& r, vla::v1::EndEpisodeResponse* out);
+void FillStartResponse(const episode::StartReply& r, vla::v1::StartEpisodeResponse* out);
+void FillStepResponse(const episode::StepReply& r, vla::v1::StepResponse* out);
+void FillEndResponse(const episode::EndReply& r, vla::v1::EndEpisodeResponse* out);
 
 }  // namespace vla::server

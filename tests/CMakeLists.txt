@@ -28,7 +28,7 @@ vla_add_gtest_dir(vla_ops_tests engine/ops vla_engine)  # the Backend's ops (CUD
 vla_add_gtest_dir(vla_tools_tests tools ${VLA_ENGINE_TEST_LIBS})
 vla_add_gtest_dir(vla_golden_tests golden vla_engine nlohmann_json::nlohmann_json)
 if(VLA_BUILD_SERVER)
-  vla_add_gtest_dir(vla_episode_tests episode vla_server_lib vla_client_lib)
+  vla_add_gtest_dir(vla_episode_tests episode vla_episode vla_client_lib)
   vla_add_gtest_dir(vla_server_tests server vla_server_lib vla_client_lib)
   vla_add_gtest_dir(vla_clients_tests clients vla_client_lib)
   vla_add_gtest_dir(vla_e2e_tests e2e vla_client_lib)

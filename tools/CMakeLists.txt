@@ -1,5 +1,6 @@
 # Tools: each tools/<name>.cc with a main() becomes build/bin/vla-<name> (underscores become
-# dashes). Clients of the engine and of selection: neither library depends on them.
+# dashes). Clients of the engine, selection and episode libraries: none of them depends on the
+# tools.
 file(GLOB VLA_TOOL_SRCS CONFIGURE_DEPENDS *.cc)
 file(GLOB VLA_TOOL_LIB_SRCS CONFIGURE_DEPENDS lib/*.cc)
 if(VLA_TOOL_LIB_SRCS)
@@ -14,9 +15,8 @@ foreach(src ${VLA_TOOL_SRCS})
   get_filename_component(stem ${src} NAME_WE)
   string(REPLACE "_" "-" exe "vla-${stem}")
   add_executable(${exe} ${src})
-  target_link_libraries(${exe} PRIVATE PkgConfig::SENTENCEPIECE vla_engine vla_selection
-                        absl::flags absl::flags_parse nlohmann_json::nlohmann_json)
-  target_compile_definitions(${exe} PRIVATE VLA_TOOLS_HAVE_SELECTION=1)
+  target_link_libraries(${exe} PRIVATE PkgConfig::SENTENCEPIECE vla_episode vla_engine
+                        vla_selection absl::flags absl::flags_parse nlohmann_json::nlohmann_json)
   if(TARGET vla_tools_lib)
     target_link_libraries(${exe} PRIVATE vla_tools_lib)
   endif()

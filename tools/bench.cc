@@ -16,12 +16,12 @@
 // Reuse settings (--reuse, comma-separated; each is run at every batch size):
 //   none             full recompute every step (the server's policy "none")
 //   <policy>         a reuse policy of selection/ (infoentropy, vla_cache, visual_entropy,
-//                    attention_entropy, static_combined) run exactly as the server runs it
-//                    (server/engine_worker.cc): frames of a deterministic synthetic episode
-//                    (a static textured table, fixed objects and a moving gripper, one episode
-//                    per session), the previous step's attention statistics captured in the
-//                    prefill, the plan made by selection::MakeTokenPlan with default params.
-//                    Needs vla-bench linked with vla_selection (VLA_TOOLS_HAVE_SELECTION).
+//                    attention_entropy, static_combined) planned by the server's own planner
+//                    (episode/step_planner.h: PlanStep and CommitStep on each session's
+//                    ReuseState) with default params and no staleness cap, on frames of a
+//                    deterministic synthetic episode (a static textured table, fixed objects and
+//                    a moving gripper, one episode per session), the previous step's attention
+//                    statistics captured in the prefill.
 //   fixed:<f>        round(f * 256) visual tokens (a fixed spread pattern) reuse their cached K/V
 //                    from layer 2 on (layers 0-1 full, as the policies' reuse_start_layer), every
 //                    step after the first; no statistics are captured.
@@ -47,7 +47,10 @@
 #include <memory>
 #include <numeric>
 #include <optional>
+#include <span>
 #include <string>
+#include <utility>
+#include <variant>
 #include <vector>
 
 #include "absl/flags/flag.h"
@@ -73,10 +76,9 @@
 #include "tools/lib/tiny_model.h"
 #include "nlohmann/json.hpp"
 
-#if defined(VLA_TOOLS_HAVE_SELECTION)
+#include "episode/episode_types.h"
+#include "episode/step_planner.h"
 #include "selection/policy.h"
-#include "selection/token_plan.h"
-#endif
 
 #if defined(VLA_HAVE_CUDA) && __has_include(<cuda_runtime_api.h>)
 #include <cuda_runtime_api.h>
@@ -344,11 +346,8 @@ std::string CardName(const std::string& device_flag, int device_index) {
 struct ReuseSetting {
   std::string name;  // as given
   enum Kind { kNone, kFixed, kPolicy } kind = kNone;
-  double fraction = 0;
-#if defined(VLA_TOOLS_HAVE_SELECTION)
-  selection::PolicyKind policy = selection::PolicyKind::kNone;
-  selection::PolicyParams params;
-#endif
+  double fraction = 0;           // kFixed
+  episode::EpisodeConfig config;  // kPolicy: its policy with default params, no staleness cap
 };
 
 absl::StatusOr<ReuseSetting> ParseReuse(const std::string& s) {
@@ -363,32 +362,22 @@ absl::StatusOr<ReuseSetting> ParseReuse(const std::string& s) {
     }
     return r;
   }
-#if defined(VLA_TOOLS_HAVE_SELECTION)
-  ASSIGN_OR_RETURN(r.policy, selection::ParsePolicyKind(s));
-  if (!selection::IsReusePolicy(r.policy)) {
+  ASSIGN_OR_RETURN(r.config.policy, selection::ParsePolicyKind(s));
+  if (!selection::IsReusePolicy(r.config.policy)) {
     return absl::InvalidArgumentError(absl::StrCat(
         "--reuse=", s, ": only reuse policies (KV reuse across steps) are benchmarked here"));
   }
   r.kind = ReuseSetting::kPolicy;
   return r;
-#else
-  return absl::InvalidArgumentError(absl::StrCat(
-      "--reuse=", s, ": this vla-bench was built without vla_selection "
-      "(VLA_TOOLS_HAVE_SELECTION); use none or fixed:<fraction>"));
-#endif
 }
 
-// One benchmark session: an episode with its KV cache and the policy's state between steps.
+// One benchmark session: an episode with its KV cache and, as in the server, its reuse state
+// between steps (episode/step_planner.h).
 struct BenchSession {
   std::unique_ptr<kv_cache::KvCache> kv;
   int episode = 0;
-  int t = 0;
-  openvla::RgbImage prev_frame;
-  bool have_prev = false;
-  openvla::AttentionStats prev_stats;
-  std::vector<double> prev_entropies;
-  openvla::ReusePlan plan;
-  openvla::AttentionCapture capture;
+  episode::ReuseState reuse;  // next_t, the previous frame and statistics
+  episode::StepPlan plan;     // this step's
   std::vector<int> tokens;
   std::vector<int> prev_tokens;  // the previous step's tokens: the verify modes' draft
 };
@@ -402,323 +391,385 @@ absl::StatusOr<openvla::DecodeMode> ParseDecodeMode(const std::string& s) {
       absl::StrCat("--decode=", s, ": expected greedy, verify, verify_prefill or relaxed"));
 }
 
-// The plan of this step for one session (the server's RunSteps, minus the staleness cap).
-absl::Status MakePlan(const ReuseSetting& r, int num_layers, int num_text, BenchSession& s,
+// fixed:<f> at timestep t: round(f * 256) tokens (a fixed spread pattern) reuse their K/V from
+// layer 2 on; nothing at t = 0.
+openvla::ReusePlan FixedPlan(double fraction, int t, int num_layers) {
+  openvla::ReusePlan plan;
+  const int n = static_cast<int>(std::lround(fraction * kNumVisualTokens));
+  if (t == 0 || n == 0) return plan;
+  const int stop = std::min(2, num_layers - 1);
+  plan.stop_layer.assign(kNumVisualTokens, openvla::kNeverStops);
+  plan.drop.assign(kNumVisualTokens, 0);
+  for (int i = 0; i < n; ++i) plan.stop_layer[(i * 97) % kNumVisualTokens] = stop;
+  return plan;
+}
+
+// The plan of this step for one session; a policy's is made by the server's planner (PlanStep).
+absl::Status MakePlan(const ReuseSetting& r, const episode::PlanShape& shape, BenchSession& s,
                       const openvla::RgbImage& frame) {
-  s.plan = openvla::ReusePlan();
-  s.capture = openvla::AttentionCapture();
+  s.plan = episode::StepPlan();
   switch (r.kind) {
     case ReuseSetting::kNone:
       return absl::OkStatus();
-    case ReuseSetting::kFixed: {
-      if (s.t == 0) return absl::OkStatus();
-      const int n = static_cast<int>(std::lround(r.fraction * kNumVisualTokens));
-      if (n == 0) return absl::OkStatus();
-      const int stop = std::min(2, num_layers - 1);
-      s.plan.stop_layer.assign(kNumVisualTokens, openvla::kNeverStops);
-      s.plan.drop.assign(kNumVisualTokens, 0);
-      for (int i = 0; i < n; ++i) s.plan.stop_layer[(i * 97) % kNumVisualTokens] = stop;
+    case ReuseSetting::kFixed:
+      s.plan.reuse = FixedPlan(r.fraction, s.reuse.next_t, shape.num_layers);
       return absl::OkStatus();
-    }
-    case ReuseSetting::kPolicy: {
-#if defined(VLA_TOOLS_HAVE_SELECTION)
-      selection::StepInputs in;
-      in.t = s.t;
-      if (s.have_prev) in.prev_rgb = s.prev_frame.pixels;
-      in.cur_rgb = frame.pixels;
-      in.num_layers = num_layers;
-      in.num_text = num_text;
-      in.mean_text_to_vision = s.prev_stats.text_to_vision_mean;
-      for (size_t i = 0; i < s.prev_stats.layers.size(); ++i) {
-        in.layer_text_to_vision.push_back(
-            {s.prev_stats.layers[i], s.prev_stats.layer_text_to_vision[i]});
-      }
-      in.layer_entropies = s.prev_entropies;
-      ASSIGN_OR_RETURN(selection::TokenPlan tp, selection::MakeTokenPlan(r.policy, r.params, in));
-      if (!tp.IsFull() || tp.NumSkipped() > 0) {
-        s.plan.stop_layer.assign(tp.skip_from.begin(), tp.skip_from.end());
-        s.plan.drop.resize(kNumVisualTokens);
-        for (int i = 0; i < kNumVisualTokens; ++i) {
-          s.plan.drop[i] = tp.mode[i] == selection::SkipMode::kDrop;
-        }
-      }
-      const auto req = selection::RequiredStatistics(r.policy, r.params, num_layers);
-      s.capture.text_to_vision_mean = req.mean_text_to_vision;
-      s.capture.layers = req.layers;
-      s.capture.layer_entropy = req.layer_entropies;
+    case ReuseSetting::kPolicy:
+      ASSIGN_OR_RETURN(s.plan, episode::PlanStep(r.config, s.reuse, frame, shape));
       return absl::OkStatus();
-#else
-      return absl::InternalError("no selection library");
-#endif
-    }
   }
   return absl::OkStatus();
 }
 
 // ------------------------------------------------------------------------------- one run ----
 
+// One (reuse, decode mode, batch) run: its sessions and the model they run on.
+struct RunContext {
+  openvla::OpenVlaModel* model = nullptr;
+  Backend* be = nullptr;
+  const ReuseSetting* reuse = nullptr;
+  openvla::DecodeMode decode_mode = openvla::DecodeMode::kGreedy;
+  std::vector<int> ids;  // the prompt
+  int prompt_length = 0;
+  episode::PlanShape shape;
+  std::vector<BenchSession> sessions;
+};
+
+// What one step of the batch measured (ms unless named otherwise).
+struct StepTimes {
+  double step = 0, total = 0, preprocess = 0, selection = 0, vision = 0, prefill = 0, decode = 0;
+  std::vector<double> passes;  // greedy: each decode pass
+  double flops_mean = 0;       // prefill FLOPs per session
+  double reused = 0;           // visual tokens not computed in the last layer, per session
+  double passes_run = 0, accepted = 0;
+};
+
+absl::StatusOr<RunContext> SetUpRun(openvla::OpenVlaModel& model, Backend& be,
+                                    const ReuseSetting& reuse, openvla::DecodeMode decode_mode,
+                                    int batch, std::shared_ptr<kv_cache::KvPool>* pool) {
+  const auto& t = model.config().text;
+  RunContext run;
+  run.model = &model;
+  run.be = &be;
+  run.reuse = &reuse;
+  run.decode_mode = decode_mode;
+  run.ids = PromptIds(model.config());
+  run.prompt_length = openvla::OpenVlaModel::PromptLength(static_cast<int>(run.ids.size()));
+  run.shape = {t.num_hidden_layers, run.prompt_length - 1 - kNumVisualTokens, t.hidden_size};
+  const int kvd = t.num_key_value_heads * t.head_dim();
+  const int capacity = run.prompt_length + openvla::kActionTokens;
+  const int64_t kv_bytes = kv_cache::KvPool::BytesFor(t.num_hidden_layers, capacity, kvd,
+                                                      be.activation_dtype());
+  *pool = kv_cache::KvPool::Create(&be, kv_bytes * batch);
+  run.sessions.resize(batch);
+  for (int b = 0; b < batch; ++b) {
+    ASSIGN_OR_RETURN(run.sessions[b].kv, (*pool)->Acquire(t.num_hidden_layers, capacity, kvd));
+    run.sessions[b].episode = b;
+  }
+  return run;
+}
+
+// The prefill items of the batch: each session's plan, its capture (when it asks for one) and,
+// verifying in the prefill, its previous tokens as the draft.
+std::vector<openvla::PrefillItem> PrefillItems(RunContext& run, const Tensor& visual) {
+  const int batch = static_cast<int>(run.sessions.size());
+  std::vector<openvla::PrefillItem> pre(batch);
+  for (int b = 0; b < batch; ++b) {
+    BenchSession& s = run.sessions[b];
+    pre[b].kv = s.kv.get();
+    pre[b].visual = visual.RowSlice(static_cast<int64_t>(b) * kNumVisualTokens,
+                                    static_cast<int64_t>(b + 1) * kNumVisualTokens);
+    pre[b].text_ids = run.ids;
+    pre[b].plan = s.plan.reuse.empty() ? nullptr : &s.plan.reuse;
+    const auto& cap = s.plan.capture;
+    const bool want = cap.text_to_vision_mean || cap.layer_entropy || !cap.layers.empty();
+    pre[b].capture = want ? &cap : nullptr;
+    if (run.decode_mode == openvla::DecodeMode::kVerifyInPrefill &&
+        static_cast<int>(s.prev_tokens.size()) == openvla::kActionTokens) {
+      pre[b].draft = std::span<const int>(s.prev_tokens.data(), openvla::kActionTokens - 1);
+    }
+  }
+  return pre;
+}
+
+// Greedy decoding, one timed pass at a time.
+absl::Status DecodeGreedy(RunContext& run, std::vector<openvla::DecodeItem>& dec,
+                          StepTimes& times) {
+  const int decode_passes = openvla::kActionTokens - 1;
+  times.passes.assign(decode_passes, 0);
+  for (int k = 0; k < decode_passes; ++k) {
+    const auto t0 = Clock::now();
+    RETURN_IF_ERROR(run.model->Decode(dec));
+    RETURN_IF_ERROR(run.be->Synchronize());
+    times.passes[k] = MsSince(t0);
+    for (size_t b = 0; b < dec.size(); ++b) {
+      run.sessions[b].tokens.push_back(dec[b].next_token);
+      dec[b].token = dec[b].next_token;
+      dec[b].position++;
+    }
+  }
+  times.passes_run = decode_passes;
+  return absl::OkStatus();
+}
+
+// The engine's multi-token verification (Pipeline::Step's decode, verbatim in effect).
+absl::Status DecodeVerify(RunContext& run, const std::vector<openvla::PrefillItem>& pre,
+                          std::vector<openvla::DecodeItem>& dec, StepTimes& times) {
+  const size_t batch = run.sessions.size();
+  std::vector<openvla::DraftOptions> options(batch);
+  std::vector<std::vector<int>> drafts(batch), tokens(batch);
+  int prefill_accepted = 0;
+  for (size_t b = 0; b < batch; ++b) {
+    const BenchSession& s = run.sessions[b];
+    options[b].speculate = true;
+    options[b].relaxed_bins = run.decode_mode == openvla::DecodeMode::kRelaxed ? 9 : -1;
+    if (static_cast<int>(s.prev_tokens.size()) == openvla::kActionTokens) {
+      drafts[b] = s.prev_tokens;
+    }
+    if (!pre[b].draft.empty()) {
+      std::vector<int> fed = {run.ids.back()}, pred = {pre[b].next_token};
+      fed.insert(fed.end(), pre[b].draft.begin(), pre[b].draft.end());
+      pred.insert(pred.end(), pre[b].draft_next_tokens.begin(), pre[b].draft_next_tokens.end());
+      prefill_accepted += openvla::AcceptDraft(fed, pred, openvla::kActionTokens, -1, &tokens[b]);
+    } else {
+      tokens[b] = {pre[b].next_token};
+    }
+  }
+  std::vector<int> run_passes, accepted;
+  RETURN_IF_ERROR(run.model->VerifyDecode(dec, openvla::kActionTokens, options, &drafts, &tokens,
+                                          &run_passes, &accepted));
+  RETURN_IF_ERROR(run.be->Synchronize());
+  times.passes_run = 0;
+  times.accepted = prefill_accepted;
+  for (size_t b = 0; b < batch; ++b) {
+    run.sessions[b].tokens = tokens[b];
+    times.passes_run = std::max(times.passes_run, static_cast<double>(run_passes[b]));
+    times.accepted += accepted[b];
+  }
+  times.accepted /= static_cast<double>(batch);
+  return absl::OkStatus();
+}
+
+// One step of every session: preprocessing, plans, vision, prefill and decode, timed by
+// stage; then each session's state moves on as the server's does (CommitStep).
+absl::StatusOr<StepTimes> RunStep(RunContext& run, bool timed, DeviceMemory& mem,
+                                  std::vector<int>* tokens0, std::vector<double>* action0) {
+  const int batch = static_cast<int>(run.sessions.size());
+  // Frames of this step (generation is the simulator's, not timed).
+  std::vector<openvla::RgbImage> frames(batch);
+  for (int b = 0; b < batch; ++b) {
+    frames[b] = EpisodeFrame(run.sessions[b].reuse.next_t, run.sessions[b].episode);
+  }
+  StepTimes times;
+  const auto t_total = Clock::now();
+  auto t0 = Clock::now();
+  std::vector<std::vector<float>> pixels(batch);
+  std::vector<const std::vector<float>*> px(batch);
+  for (int b = 0; b < batch; ++b) {
+    ASSIGN_OR_RETURN(pixels[b], openvla::NormalizeForTowers(frames[b]));
+    px[b] = &pixels[b];
+  }
+  times.preprocess = MsSince(t0);
+
+  t0 = Clock::now();
+  for (int b = 0; b < batch; ++b) {
+    RETURN_IF_ERROR(MakePlan(*run.reuse, run.shape, run.sessions[b], frames[b]));
+    times.reused += run.sessions[b].plan.reuse.NumAffected();
+  }
+  times.reused /= batch;
+  times.selection = MsSince(t0);
+
+  const auto t_step = Clock::now();
+  t0 = Clock::now();
+  ASSIGN_OR_RETURN(Tensor visual, run.model->EncodeImages(px));
+  RETURN_IF_ERROR(run.be->Synchronize());
+  times.vision = MsSince(t0);
+  if (timed) mem.Sample();
+
+  t0 = Clock::now();
+  std::vector<openvla::PrefillItem> pre = PrefillItems(run, visual);
+  RETURN_IF_ERROR(run.model->Prefill(pre));
+  RETURN_IF_ERROR(run.be->Synchronize());
+  times.prefill = MsSince(t0);
+  if (timed) mem.Sample();
+
+  std::vector<openvla::DecodeItem> dec(batch);
+  for (int b = 0; b < batch; ++b) {
+    dec[b].kv = pre[b].kv;
+    dec[b].plan = pre[b].plan;
+    dec[b].token = pre[b].next_token;
+    dec[b].position = run.prompt_length;
+    run.sessions[b].tokens.assign(1, pre[b].next_token);
+  }
+  const auto t_dec = Clock::now();
+  RETURN_IF_ERROR(run.decode_mode == openvla::DecodeMode::kGreedy
+                      ? DecodeGreedy(run, dec, times)
+                      : DecodeVerify(run, pre, dec, times));
+  times.decode = MsSince(t_dec);
+  times.step = MsSince(t_step);
+  if (timed) mem.Sample();
+
+  // Action decoding and the sessions' state for the next step (host, part of the total).
+  const auto& cfg = run.model->config();
+  for (int b = 0; b < batch; ++b) {
+    BenchSession& s = run.sessions[b];
+    ASSIGN_OR_RETURN(openvla::DecodedAction act,
+                     openvla::DecodeActionTokens(s.tokens, cfg, cfg.norm_stats.begin()->first));
+    if (b == 0) {
+      *tokens0 = s.tokens;
+      *action0 = act.action;
+    }
+    episode::CommitStep(s.plan, std::move(pre[b].stats), std::move(frames[b]), s.reuse);
+    s.prev_tokens = s.tokens;
+  }
+  times.total = MsSince(t_total);
+  for (const auto& p : pre) times.flops_mean += p.flops;
+  times.flops_mean /= batch;
+  return times;
+}
+
+// The timed steps of a run, stage by stage.
+struct RunSamples {
+  std::vector<double> step, total, preprocess, selection, vision, prefill, decode;
+  std::vector<std::vector<double>> passes{openvla::kActionTokens - 1};
+  std::vector<double> flops_mean, reused, passes_run, accepted;
+
+  void Add(const StepTimes& t, bool greedy) {
+    step.push_back(t.step);
+    total.push_back(t.total);
+    preprocess.push_back(t.preprocess);
+    selection.push_back(t.selection);
+    vision.push_back(t.vision);
+    prefill.push_back(t.prefill);
+    decode.push_back(t.decode);
+    if (greedy) {
+      for (size_t k = 0; k < t.passes.size(); ++k) passes[k].push_back(t.passes[k]);
+    }
+    flops_mean.push_back(t.flops_mean);
+    reused.push_back(t.reused);
+    passes_run.push_back(t.passes_run);
+    accepted.push_back(t.accepted);
+  }
+};
+
+// The floors of one step at batch `batch` (see the top of this file), ms.
+struct Floors {
+  double vision = 0, prefill = 0, prefill_full = 0, decode = 0, step = 0, step_full = 0;
+  std::vector<double> pass;
+};
+
+Floors ComputeFloors(const Costs& costs, const checkpoint::LlamaConfig& t, int prompt_length,
+                     int batch, double mean_flops) {
+  const double bw = absl::GetFlag(FLAGS_copy_bandwidth), rate = absl::GetFlag(FLAGS_gemm_rate);
+  const int kvd = t.num_key_value_heads * t.head_dim();
+  const double full_flops = FullPrefillFlops(t, prompt_length);
+  Floors f;
+  f.vision = std::max(batch * costs.vision_flops_per_image / rate,
+                      (costs.vision_weight_bytes + costs.projector_weight_bytes) / bw) * 1e3;
+  f.prefill_full = std::max(batch * full_flops / rate, costs.llm_weight_bytes / bw) * 1e3;
+  f.prefill = std::max(batch * mean_flops / rate, costs.llm_weight_bytes / bw) * 1e3;
+  const int decode_passes = openvla::kActionTokens - 1;
+  f.pass.resize(decode_passes);
+  for (int k = 0; k < decode_passes; ++k) {
+    const double keys = prompt_length + k + 1;
+    const double kv_read = 2.0 * t.num_hidden_layers * keys * kvd * costs.act_bytes;
+    const double bytes = costs.llm_weight_bytes + batch * kv_read;
+    const double flops = batch * (2 * costs.llm_params_per_token +
+                                  2.0 * 2.0 * keys * t.hidden_size * t.num_hidden_layers);
+    f.pass[k] = std::max(bytes / bw, flops / rate) * 1e3;
+    f.decode += f.pass[k];
+  }
+  f.step = f.vision + f.prefill + f.decode;
+  f.step_full = f.vision + f.prefill_full + f.decode;
+  return f;
+}
+
 struct RunResult {
   nlohmann::json json;
   double step_p50 = 0, total_p50 = 0, floor_step = 0, actions_per_s = 0, reused_mean = 0;
 };
 
-absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, const Costs& costs,
-                                 const ReuseSetting& reuse, const std::string& decode_name,
-                                 openvla::DecodeMode decode_mode, int B, int steps, int warmup,
-                                 DeviceMemory& mem) {
-  const auto& cfg = model.config();
-  const auto& t = cfg.text;
-  const std::vector<int> ids = PromptIds(cfg);
-  const int n = openvla::OpenVlaModel::PromptLength(static_cast<int>(ids.size()));
-  const int num_text = n - 1 - kNumVisualTokens;
-  const int kvd = t.num_key_value_heads * t.head_dim();
-  const int capacity = n + openvla::kActionTokens;
-  const int64_t kv_bytes = kv_cache::KvPool::BytesFor(t.num_hidden_layers, capacity, kvd,
-                                                      be.activation_dtype());
-  auto pool = kv_cache::KvPool::Create(&be, kv_bytes * B);
-  std::vector<BenchSession> sessions(B);
-  for (int b = 0; b < B; ++b) {
-    ASSIGN_OR_RETURN(sessions[b].kv, pool->Acquire(t.num_hidden_layers, capacity, kvd));
-    sessions[b].episode = b;
-  }
-
-  const int decode_passes = openvla::kActionTokens - 1;
-  std::vector<double> step_ms, total_ms, pre_ms, sel_ms, vis_ms, prefill_ms, decode_ms;
-  std::vector<std::vector<double>> pass_ms(decode_passes);
-  std::vector<double> flops_mean, reused, affected_per_step, passes_run, accepted_run;
-  std::vector<int> tokens0;
-  std::vector<double> action0;
-  for (int step = 0; step < warmup + steps; ++step) {
-    const bool timed = step >= warmup;
-    // Frames of this step (generation is the simulator's, not timed).
-    std::vector<openvla::RgbImage> frames(B);
-    for (int b = 0; b < B; ++b) frames[b] = EpisodeFrame(sessions[b].t, sessions[b].episode);
-
-    const auto t_total = Clock::now();
-    auto t0 = Clock::now();
-    std::vector<std::vector<float>> pixels(B);
-    std::vector<const std::vector<float>*> px(B);
-    for (int b = 0; b < B; ++b) {
-      ASSIGN_OR_RETURN(pixels[b], openvla::NormalizeForTowers(frames[b]));
-      px[b] = &pixels[b];
-    }
-    const double t_pre = MsSince(t0);
-
-    t0 = Clock::now();
-    double affected = 0;
-    for (int b = 0; b < B; ++b) {
-      RETURN_IF_ERROR(MakePlan(reuse, t.num_hidden_layers, num_text, sessions[b], frames[b]));
-      affected += sessions[b].plan.NumAffected();
-    }
-    const double t_sel = MsSince(t0);
-
-    const auto t_step = Clock::now();
-    t0 = Clock::now();
-    ASSIGN_OR_RETURN(Tensor visual, model.EncodeImages(px));
-    RETURN_IF_ERROR(be.Synchronize());
-    const double t_vis = MsSince(t0);
-    if (timed) mem.Sample();
-
-    t0 = Clock::now();
-    std::vector<openvla::PrefillItem> pre(B);
-    for (int b = 0; b < B; ++b) {
-      pre[b].kv = sessions[b].kv.get();
-      pre[b].visual = visual.RowSlice(static_cast<int64_t>(b) * kNumVisualTokens,
-                                      static_cast<int64_t>(b + 1) * kNumVisualTokens);
-      pre[b].text_ids = ids;
-      pre[b].plan = sessions[b].plan.empty() ? nullptr : &sessions[b].plan;
-      const auto& cap = sessions[b].capture;
-      const bool want = cap.text_to_vision_mean || cap.layer_entropy || !cap.layers.empty();
-      pre[b].capture = want ? &cap : nullptr;
-      if (decode_mode == openvla::DecodeMode::kVerifyInPrefill &&
-          static_cast<int>(sessions[b].prev_tokens.size()) == openvla::kActionTokens) {
-        pre[b].draft = std::span<const int>(sessions[b].prev_tokens.data(), decode_passes);
-      }
-    }
-    RETURN_IF_ERROR(model.Prefill(pre));
-    RETURN_IF_ERROR(be.Synchronize());
-    const double t_prefill = MsSince(t0);
-    if (timed) mem.Sample();
-
-    std::vector<openvla::DecodeItem> dec(B);
-    for (int b = 0; b < B; ++b) {
-      dec[b].kv = pre[b].kv;
-      dec[b].plan = pre[b].plan;
-      dec[b].token = pre[b].next_token;
-      dec[b].position = n;
-      sessions[b].tokens.assign(1, pre[b].next_token);
-    }
-    std::vector<double> passes(decode_passes);
-    const auto t_dec = Clock::now();
-    double step_passes = decode_passes, step_accepted = 0;
-    if (decode_mode == openvla::DecodeMode::kGreedy) {
-      for (int k = 0; k < decode_passes; ++k) {
-        t0 = Clock::now();
-        RETURN_IF_ERROR(model.Decode(dec));
-        RETURN_IF_ERROR(be.Synchronize());
-        passes[k] = MsSince(t0);
-        for (int b = 0; b < B; ++b) {
-          sessions[b].tokens.push_back(dec[b].next_token);
-          dec[b].token = dec[b].next_token;
-          dec[b].position++;
-        }
-      }
-    } else {
-      // The engine's multi-token verification (Pipeline::Step's decode, verbatim in effect).
-      std::vector<openvla::DraftOptions> options(B);
-      std::vector<std::vector<int>> drafts(B), tokens(B);
-      int prefill_accepted = 0;
-      for (int b = 0; b < B; ++b) {
-        options[b].speculate = true;
-        options[b].relaxed_bins = decode_mode == openvla::DecodeMode::kRelaxed ? 9 : -1;
-        if (static_cast<int>(sessions[b].prev_tokens.size()) == openvla::kActionTokens) {
-          drafts[b] = sessions[b].prev_tokens;
-        }
-        if (!pre[b].draft.empty()) {
-          std::vector<int> fed = {ids.back()}, pred = {pre[b].next_token};
-          fed.insert(fed.end(), pre[b].draft.begin(), pre[b].draft.end());
-          pred.insert(pred.end(), pre[b].draft_next_tokens.begin(),
-                      pre[b].draft_next_tokens.end());
-          prefill_accepted +=
-              openvla::AcceptDraft(fed, pred, openvla::kActionTokens, -1, &tokens[b]);
-        } else {
-          tokens[b] = {pre[b].next_token};
-        }
-      }
-      std::vector<int> run_passes, accepted;
-      RETURN_IF_ERROR(model.VerifyDecode(dec, openvla::kActionTokens, options, &drafts, &tokens,
-                                         &run_passes, &accepted));
-      RETURN_IF_ERROR(be.Synchronize());
-      step_passes = 0;
-      step_accepted = prefill_accepted;
-      for (int b = 0; b < B; ++b) {
-        sessions[b].tokens = tokens[b];
-        step_passes = std::max(step_passes, static_cast<double>(run_passes[b]));
-        step_accepted += accepted[b];
-      }
-      step_accepted /= B;
-    }
-    const double t_decode = MsSince(t_dec);
-    const double t_s = MsSince(t_step);
-    if (timed) mem.Sample();
-
-    // Action decoding and the policy's state for the next step (host, part of the total).
-    for (int b = 0; b < B; ++b) {
-      BenchSession& s = sessions[b];
-      ASSIGN_OR_RETURN(openvla::DecodedAction act,
-                       openvla::DecodeActionTokens(s.tokens, cfg, cfg.norm_stats.begin()->first));
-      if (b == 0) {
-        tokens0 = s.tokens;
-        action0 = act.action;
-      }
-      s.prev_stats = std::move(pre[b].stats);
-      s.prev_entropies.assign(s.prev_stats.layer_entropy.begin(), s.prev_stats.layer_entropy.end());
-      s.prev_frame = std::move(frames[b]);
-      s.prev_tokens = s.tokens;
-      s.have_prev = true;
-      s.t++;
-    }
-    const double t_tot = MsSince(t_total);
-
-    if (timed) {
-      step_ms.push_back(t_s);
-      total_ms.push_back(t_tot);
-      pre_ms.push_back(t_pre);
-      sel_ms.push_back(t_sel);
-      vis_ms.push_back(t_vis);
-      prefill_ms.push_back(t_prefill);
-      decode_ms.push_back(t_decode);
-      if (decode_mode == openvla::DecodeMode::kGreedy) {
-        for (int k = 0; k < decode_passes; ++k) pass_ms[k].push_back(passes[k]);
-      }
-      double f = 0;
-      for (const auto& p : pre) f += p.flops;
-      flops_mean.push_back(f / B);
-      reused.push_back(affected / B);
-      passes_run.push_back(step_passes);
-      accepted_run.push_back(step_accepted);
-    }
-    std::fprintf(stderr, "  [%s B=%d] step %d%s: %.2f ms (vision %.2f, prefill %.2f, decode %.2f), "
-                 "%.1f tokens reused\n", reuse.name.c_str(), B, step, timed ? "" : " (warmup)", t_s,
-                 t_vis, t_prefill, t_decode, affected / B);
-  }
-
-  // Floors.
-  const double bw = absl::GetFlag(FLAGS_copy_bandwidth), rate = absl::GetFlag(FLAGS_gemm_rate);
-  const double full_flops = FullPrefillFlops(t, n);
-  const double mean_flops = Summarize(flops_mean).mean;
-  const double floor_vision =
-      std::max(B * costs.vision_flops_per_image / rate,
-               (costs.vision_weight_bytes + costs.projector_weight_bytes) / bw) * 1e3;
-  const double floor_prefill_full = std::max(B * full_flops / rate, costs.llm_weight_bytes / bw) * 1e3;
-  const double floor_prefill = std::max(B * mean_flops / rate, costs.llm_weight_bytes / bw) * 1e3;
-  std::vector<double> floor_pass(decode_passes);
-  double floor_decode = 0;
-  for (int k = 0; k < decode_passes; ++k) {
-    const double keys = n + k + 1;
-    const double kv_read = 2.0 * t.num_hidden_layers * keys * kvd * costs.act_bytes;
-    const double bytes = costs.llm_weight_bytes + B * kv_read;
-    const double flops = B * (2 * costs.llm_params_per_token +
-                              2.0 * 2.0 * keys * t.hidden_size * t.num_hidden_layers);
-    floor_pass[k] = std::max(bytes / bw, flops / rate) * 1e3;
-    floor_decode += floor_pass[k];
-  }
-  const double floor_step = floor_vision + floor_prefill + floor_decode;
-  const double floor_step_full = floor_vision + floor_prefill_full + floor_decode;
-
+RunResult Report(const RunContext& run, const RunSamples& s, const Costs& costs,
+                 const std::string& decode_name, int steps, int warmup) {
+  const int batch = static_cast<int>(run.sessions.size());
+  const auto& t = run.model->config().text;
+  const bool greedy = run.decode_mode == openvla::DecodeMode::kGreedy;
+  const double mean_flops = Summarize(s.flops_mean).mean;
+  const Floors floors = ComputeFloors(costs, t, run.prompt_length, batch, mean_flops);
   RunResult rr;
-  const Summary ss = Summarize(step_ms);
+  const Summary ss = Summarize(s.step);
   rr.step_p50 = ss.p50;
-  rr.total_p50 = Summarize(total_ms).p50;
-  rr.floor_step = floor_step;
-  rr.actions_per_s = ss.p50 > 0 ? B * 1e3 / ss.p50 : 0;
-  rr.reused_mean = Summarize(reused).mean;
+  rr.total_p50 = Summarize(s.total).p50;
+  rr.floor_step = floors.step;
+  rr.actions_per_s = ss.p50 > 0 ? batch * 1e3 / ss.p50 : 0;
+  rr.reused_mean = Summarize(s.reused).mean;
   nlohmann::json stages = {
-      {"preprocess_host", ToJson(Summarize(pre_ms))},
-      {"selection_host", ToJson(Summarize(sel_ms))},
-      {"vision_and_projector", ToJson(Summarize(vis_ms))},
-      {"prefill", ToJson(Summarize(prefill_ms))},
-      {"decode_total", ToJson(Summarize(decode_ms))},
+      {"preprocess_host", ToJson(Summarize(s.preprocess))},
+      {"selection_host", ToJson(Summarize(s.selection))},
+      {"vision_and_projector", ToJson(Summarize(s.vision))},
+      {"prefill", ToJson(Summarize(s.prefill))},
+      {"decode_total", ToJson(Summarize(s.decode))},
   };
   nlohmann::json passes = nlohmann::json::array();
-  for (int k = 0; k < decode_passes && decode_mode == openvla::DecodeMode::kGreedy; ++k) {
-    nlohmann::json p = ToJson(Summarize(pass_ms[k]));
+  for (size_t k = 0; k < floors.pass.size() && greedy; ++k) {
+    nlohmann::json p = ToJson(Summarize(s.passes[k]));
     p["pass"] = k + 1;
-    p["floor_ms"] = floor_pass[k];
+    p["floor_ms"] = floors.pass[k];
     passes.push_back(p);
   }
   stages["decode_passes"] = passes;
   rr.json = {
-      {"reuse", reuse.name},
+      {"reuse", run.reuse->name},
       {"decode", decode_name},
-      {"decode_passes_per_step_mean", Summarize(passes_run).mean},
+      {"decode_passes_per_step_mean", Summarize(s.passes_run).mean},
       {"decode_passes_note", "passes the batch ran per step (the most any session needed)"},
-      {"draft_tokens_accepted_mean", Summarize(accepted_run).mean},
-      {"batch", B},
+      {"draft_tokens_accepted_mean", Summarize(s.accepted).mean},
+      {"batch", batch},
       {"steps", steps},
       {"warmup", warmup},
-      {"prompt_length", n},
+      {"prompt_length", run.prompt_length},
       {"step_ms", ToJson(ss)},
-      {"total_ms", ToJson(Summarize(total_ms))},
+      {"total_ms", ToJson(Summarize(s.total))},
       {"stages_ms", stages},
       {"actions_per_s", rr.actions_per_s},
-      {"actions_per_s_mean", ss.mean > 0 ? B * 1e3 / ss.mean : 0},
+      {"actions_per_s_mean", ss.mean > 0 ? batch * 1e3 / ss.mean : 0},
       {"action_note", "one action (7 tokens) per session per step; step_ms p50 of the batch"},
-      {"prefill_flops_per_session_full", full_flops},
+      {"prefill_flops_per_session_full", FullPrefillFlops(t, run.prompt_length)},
       {"prefill_flops_per_session_mean", mean_flops},
       {"reused_visual_tokens_mean", rr.reused_mean},
       {"floor_ms",
-       {{"vision_and_projector", floor_vision},
-        {"prefill", floor_prefill},
-        {"prefill_full_recompute", floor_prefill_full},
-        {"decode_total", floor_decode},
-        {"step", floor_step},
-        {"step_full_recompute", floor_step_full}}},
-      {"ratio_to_floor", floor_step > 0 ? ss.p50 / floor_step : 0},
-      {"ratio_to_full_recompute_floor", floor_step_full > 0 ? ss.p50 / floor_step_full : 0},
-      {"session0_tokens", tokens0},
-      {"session0_action", action0},
+       {{"vision_and_projector", floors.vision},
+        {"prefill", floors.prefill},
+        {"prefill_full_recompute", floors.prefill_full},
+        {"decode_total", floors.decode},
+        {"step", floors.step},
+        {"step_full_recompute", floors.step_full}}},
+      {"ratio_to_floor", floors.step > 0 ? ss.p50 / floors.step : 0},
+      {"ratio_to_full_recompute_floor", floors.step_full > 0 ? ss.p50 / floors.step_full : 0},
   };
+  return rr;
+}
+
+absl::StatusOr<RunResult> RunOne(openvla::OpenVlaModel& model, Backend& be, const Costs& costs,
+                                 const ReuseSetting& reuse, const std::string& decode_name,
+                                 openvla::DecodeMode decode_mode, int batch, int steps, int warmup,
+                                 DeviceMemory& mem) {
+  std::shared_ptr<kv_cache::KvPool> pool;
+  ASSIGN_OR_RETURN(RunContext run, SetUpRun(model, be, reuse, decode_mode, batch, &pool));
+  RunSamples samples;
+  std::vector<int> tokens0;
+  std::vector<double> action0;
+  for (int step = 0; step < warmup + steps; ++step) {
+    const bool timed = step >= warmup;
+    ASSIGN_OR_RETURN(StepTimes t, RunStep(run, timed, mem, &tokens0, &action0));
+    if (timed) samples.Add(t, decode_mode == openvla::DecodeMode::kGreedy);
+    std::fprintf(stderr, "  [%s B=%d] step %d%s: %.2f ms (vision %.2f, prefill %.2f, decode %.2f), "
+                 "%.1f tokens reused\n", reuse.name.c_str(), batch, step, timed ? "" : " (warmup)",
+                 t.step, t.vision, t.prefill, t.decode, t.reused);
+  }
+  RunResult rr = Report(run, samples, costs, decode_name, steps, warmup);
+  rr.json["session0_tokens"] = tokens0;
+  rr.json["session0_action"] = action0;
   if (mem.available) rr.json["peak_device_bytes_sampled"] = mem.peak_used();
   return rr;
 }
@@ -732,124 +783,132 @@ std::string UtcNow() {
   return buf;
 }
 
-int Main(int argc, char** argv) {
-  std::string command;
-  for (int i = 0; i < argc; ++i) absl::StrAppend(&command, i ? " " : "", argv[i]);
-  vla::SetProgramUsage(
-      "vla-bench [--device=cpu|cuda[:N]] [--batch=1,8,16,32] [--steps=N] [--warmup=N] "
-      "[--reuse=none,infoentropy,fixed:F] [--tiny] [--json=PATH]");
-  absl::ParseCommandLine(argc, argv);
-  const std::string device = absl::GetFlag(FLAGS_device);
-  const int steps = absl::GetFlag(FLAGS_steps), warmup = absl::GetFlag(FLAGS_warmup);
-  if (steps < 1 || warmup < 0) {
-    std::cerr << "vla-bench: --steps must be >= 1 and --warmup >= 0\n";
-    return 2;
-  }
+// ---------------------------------------------------------------------------------- main ----
+
+// A command-line error (exit status 2) or a failure (1), with its message.
+struct Failure {
+  int exit_code;
+  std::string message;
+};
+
+// The runs the flags ask for.
+struct BenchRuns {
+  int steps = 0, warmup = 0;
   std::vector<int> batches;
+  std::vector<ReuseSetting> reuses;
+  std::vector<std::pair<std::string, openvla::DecodeMode>> decodes;
+};
+
+std::optional<Failure> ParseRuns(BenchRuns& runs) {
+  runs.steps = absl::GetFlag(FLAGS_steps);
+  runs.warmup = absl::GetFlag(FLAGS_warmup);
+  if (runs.steps < 1 || runs.warmup < 0) {
+    return Failure{2, "--steps must be >= 1 and --warmup >= 0"};
+  }
   for (const std::string& s : absl::GetFlag(FLAGS_batch)) {
     int b = 0;
     if (!absl::SimpleAtoi(s, &b) || b < 1) {
-      std::cerr << "vla-bench: --batch: \"" << s << "\" is not a positive integer\n";
-      return 2;
+      return Failure{2, absl::StrCat("--batch: \"", s, "\" is not a positive integer")};
     }
-    batches.push_back(b);
+    runs.batches.push_back(b);
   }
-  std::vector<ReuseSetting> reuses;
   for (const std::string& s : absl::GetFlag(FLAGS_reuse)) {
-    auto r = ParseReuse(s);
-    if (!r.ok()) {
-      std::cerr << "vla-bench: " << r.status().message() << "\n";
-      return 2;
+    absl::StatusOr<ReuseSetting> r = ParseReuse(s);
+    if (!r.ok()) return Failure{2, std::string(r.status().message())};
+    if (r->kind != ReuseSetting::kNone && runs.warmup < 1) {
+      return Failure{2, absl::StrCat("--reuse=", s, " needs --warmup >= 1 (t = 0 is a full prefill)")};
     }
-    if (r->kind != ReuseSetting::kNone && warmup < 1) {
-      std::cerr << "vla-bench: --reuse=" << s << " needs --warmup >= 1 (t = 0 is a full prefill)\n";
-      return 2;
-    }
-    reuses.push_back(*r);
+    runs.reuses.push_back(*std::move(r));
   }
-
-  // Backend.
-  int device_index = 0;
-  std::unique_ptr<Backend> backend;
-  if (device == "cpu") {
-    backend = MakeCpuBackend();
-  } else if (device == "cuda" || device.rfind("cuda:", 0) == 0) {
-    if (device.size() > 5 && !absl::SimpleAtoi(device.substr(5), &device_index)) {
-      std::cerr << "vla-bench: --device=" << device << ": expected cuda:N\n";
-      return 2;
-    }
-    CudaBackendOptions options;
-    if (!absl::GetFlag(FLAGS_cuda_graphs)) options.max_graphs = 0;
-    options.split_decode_attention = absl::GetFlag(FLAGS_cuda_split_decode_attention);
-    options.tiled_attention = absl::GetFlag(FLAGS_cuda_tiled_attention);
-    auto b = MakeCudaBackend(device_index, options);
-    if (!b.ok()) {
-      std::cerr << "vla-bench: " << b.status() << "\n";
-      return 1;
-    }
-    backend = std::move(*b);
-  } else {
-    std::cerr << "vla-bench: --device=" << device << ": expected cpu|cuda[:N]\n";
-    return 2;
+  for (const std::string& d : absl::GetFlag(FLAGS_decode)) {
+    absl::StatusOr<openvla::DecodeMode> m = ParseDecodeMode(d);
+    if (!m.ok()) return Failure{2, std::string(m.status().message())};
+    runs.decodes.push_back({d, *m});
   }
+  return std::nullopt;
+}
 
+// The backend --device names (and its CUDA device index), or why there is none.
+std::variant<std::unique_ptr<Backend>, Failure> MakeBenchBackend(const std::string& device,
+                                                                 int* index) {
+  if (device == "cpu") return MakeCpuBackend();
+  if (device != "cuda" && device.rfind("cuda:", 0) != 0) {
+    return Failure{2, absl::StrCat("--device=", device, ": expected cpu|cuda[:N]")};
+  }
+  if (device.size() > 5 && !absl::SimpleAtoi(device.substr(5), index)) {
+    return Failure{2, absl::StrCat("--device=", device, ": expected cuda:N")};
+  }
+  CudaBackendOptions options;
+  if (!absl::GetFlag(FLAGS_cuda_graphs)) options.max_graphs = 0;
+  options.split_decode_attention = absl::GetFlag(FLAGS_cuda_split_decode_attention);
+  options.tiled_attention = absl::GetFlag(FLAGS_cuda_tiled_attention);
+  absl::StatusOr<std::unique_ptr<Backend>> backend = MakeCudaBackend(*index, options);
+  if (!backend.ok()) return Failure{1, backend.status().ToString()};
+  return *std::move(backend);
+}
+
+// The model of the runs: random weights of the flags' shapes, generated on the backend.
+struct BenchModel {
   checkpoint::OpenVlaConfig cfg;
-  if (absl::GetFlag(FLAGS_tiny)) {
-    cfg = tools::TinyOpenVlaConfig();
-  } else {
-    cfg = FullConfig();
-  }
-  DeviceMemory mem;
-  mem.device = device_index;
-  const double used_before = mem.used_now();
+  Costs costs;
+  std::string weight_dtype;
+  std::unique_ptr<openvla::OpenVlaModel> model;
+  double create_ms = 0;
+};
 
+absl::StatusOr<BenchModel> MakeBenchModel(Backend& backend) {
+  BenchModel m;
+  m.cfg = absl::GetFlag(FLAGS_tiny) ? tools::TinyOpenVlaConfig() : FullConfig();
   // Weight format of this backend, read off a 1x1 random weight.
-  auto probe = backend->RandomWeight(1, 1, 0.0f, 1.0f, 0);
-  if (!probe.ok()) {
-    std::cerr << "vla-bench: " << probe.status() << "\n";
-    return 1;
+  {
+    ASSIGN_OR_RETURN(Tensor probe, backend.RandomWeight(1, 1, 0.0f, 1.0f, 0));
+    m.costs = ComputeCosts(m.cfg, probe.dtype(), backend.activation_dtype());
+    m.weight_dtype = DTypeName(probe.dtype());
   }
-  const Costs costs = ComputeCosts(cfg, probe->dtype(), backend->activation_dtype());
-  const std::string weight_dtype = DTypeName(probe->dtype());
-  probe = Tensor();
-
   std::fprintf(stderr, "vla-bench: %s model, %.2f GB of weights on %s; generating them...\n",
                absl::GetFlag(FLAGS_tiny) ? "tiny" : "OpenVLA-7B-shaped",
-               costs.total_weight_bytes / 1e9, backend->name().c_str());
-  auto t0 = Clock::now();
-  auto model_or = openvla::OpenVlaModel::CreateRandom(cfg, backend.get(), absl::GetFlag(FLAGS_seed));
-  if (!model_or.ok()) {
-    std::cerr << "vla-bench: " << model_or.status() << "\n";
-    return 1;
-  }
-  std::unique_ptr<openvla::OpenVlaModel> model = std::move(*model_or);
-  if (absl::Status s = backend->Synchronize(); !s.ok()) {
-    std::cerr << "vla-bench: " << s << "\n";
-    return 1;
-  }
-  const double create_ms = MsSince(t0);
-  const double used_after_weights = mem.used_now();
-  std::fprintf(stderr, "vla-bench: weights ready in %.0f ms\n", create_ms);
+               m.costs.total_weight_bytes / 1e9, backend.name().c_str());
+  const auto t0 = Clock::now();
+  ASSIGN_OR_RETURN(m.model,
+                   openvla::OpenVlaModel::CreateRandom(m.cfg, &backend, absl::GetFlag(FLAGS_seed)));
+  RETURN_IF_ERROR(backend.Synchronize());
+  m.create_ms = MsSince(t0);
+  std::fprintf(stderr, "vla-bench: weights ready in %.0f ms\n", m.create_ms);
+  return m;
+}
 
+// The KV footprint of one session of the bench's prompt.
+struct KvShape {
+  int prompt_length = 0, capacity = 0, kv_dim = 0;
+  int64_t bytes = 0;
+};
+
+KvShape SessionKv(const checkpoint::OpenVlaConfig& cfg, const Backend& backend) {
   const auto& t = cfg.text;
-  const std::vector<int> ids = PromptIds(cfg);
-  const int n = openvla::OpenVlaModel::PromptLength(static_cast<int>(ids.size()));
-  const int kvd = t.num_key_value_heads * t.head_dim();
-  const int capacity = n + openvla::kActionTokens;
-  const int64_t kv_bytes = kv_cache::KvPool::BytesFor(t.num_hidden_layers, capacity, kvd,
-                                                      backend->activation_dtype());
-  const double card_mem = absl::GetFlag(FLAGS_card_memory_bytes);
-  std::string card = CardName(device, device_index);
-  if (card.empty()) card = absl::GetFlag(FLAGS_card);
-  if (card.empty()) card = device == "cpu" ? "cpu" : "unknown";
+  KvShape kv;
+  kv.prompt_length = openvla::OpenVlaModel::PromptLength(static_cast<int>(PromptIds(cfg).size()));
+  kv.kv_dim = t.num_key_value_heads * t.head_dim();
+  kv.capacity = kv.prompt_length + openvla::kActionTokens;
+  kv.bytes = kv_cache::KvPool::BytesFor(t.num_hidden_layers, kv.capacity, kv.kv_dim,
+                                        backend.activation_dtype());
+  return kv;
+}
 
+// The JSON report's header: the command, the device, the model and its analytic costs.
+nlohmann::json DescribeSetup(const std::string& command, const std::string& device,
+                             const std::string& card, const Backend& backend, const BenchModel& m,
+                             const KvShape& kv) {
+  const auto& cfg = m.cfg;
+  const auto& t = cfg.text;
+  const Costs& costs = m.costs;
+  const double card_mem = absl::GetFlag(FLAGS_card_memory_bytes);
   nlohmann::json out = {
       {"tool", "vla-bench"},
       {"schema", 1},
       {"date", UtcNow()},
       {"command", command},
       {"device", device},
-      {"backend", backend->name()},
+      {"backend", backend.name()},
       {"cuda_graphs", device != "cpu" && absl::GetFlag(FLAGS_cuda_graphs)},
       {"cuda_split_decode_attention",
        device != "cpu" && absl::GetFlag(FLAGS_cuda_split_decode_attention)},
@@ -864,8 +923,8 @@ int Main(int argc, char** argv) {
          {{"hidden", t.hidden_size}, {"layers", t.num_hidden_layers},
           {"heads", t.num_attention_heads}, {"kv_heads", t.num_key_value_heads},
           {"intermediate", t.intermediate_size}, {"vocab", t.vocab_size}}},
-        {"prompt_length", n},
-        {"text_ids_incl_bos", ids.size()},
+        {"prompt_length", kv.prompt_length},
+        {"text_ids_incl_bos", PromptIds(cfg).size()},
         {"action_tokens", openvla::kActionTokens}}},
       {"weights",
        {{"bytes_total", costs.total_weight_bytes},
@@ -874,14 +933,14 @@ int Main(int argc, char** argv) {
         {"bytes_llm_per_decode_pass", costs.llm_weight_bytes},
         {"bytes_embed_tokens", costs.embed_bytes},
         {"element_bytes", costs.weight_elem_bytes},
-        {"create_ms", create_ms}}},
+        {"create_ms", m.create_ms}}},
       {"kv",
-       {{"bytes_per_session", kv_bytes},
-        {"capacity_positions", capacity},
+       {{"bytes_per_session", kv.bytes},
+        {"capacity_positions", kv.capacity},
         {"card_memory_bytes", card_mem},
-        {"sessions_in_card_memory_kv_only", std::floor(card_mem / kv_bytes)},
+        {"sessions_in_card_memory_kv_only", std::floor(card_mem / kv.bytes)},
         {"sessions_in_card_memory_after_weights",
-         std::max(0.0, std::floor((card_mem - costs.total_weight_bytes) / kv_bytes))},
+         std::max(0.0, std::floor((card_mem - costs.total_weight_bytes) / kv.bytes))},
         {"note", "derived from the KV bytes per session (2 x layers x capacity x kv_dim x "
                  "element size), not measured; 'after_weights' subtracts the weight bytes only "
                  "(no activations, workspace or allocator overhead)"}}},
@@ -891,110 +950,153 @@ int Main(int argc, char** argv) {
         {"source", "shared/docs/gpu-machine.md (measured on the H100 of the GPU machine)"}}},
       {"analytic",
        {{"vision_and_projector_flops_per_image", costs.vision_flops_per_image},
-        {"prefill_flops_per_session_full", FullPrefillFlops(t, n)},
+        {"prefill_flops_per_session_full", FullPrefillFlops(t, kv.prompt_length)},
         {"llm_params_per_token", costs.llm_params_per_token}}},
   };
-  out["weight_dtype"] = weight_dtype;
-  out["activation_dtype"] = DTypeName(backend->activation_dtype());
+  out["weight_dtype"] = m.weight_dtype;
+  out["activation_dtype"] = DTypeName(backend.activation_dtype());
+  return out;
+}
+
+double PeakRssBytes() {
+  rusage ru{};
+  getrusage(RUSAGE_SELF, &ru);
+  return static_cast<double>(ru.ru_maxrss) * 1024.0;
+}
+
+void WriteJson(const nlohmann::json& j) {
+  std::ofstream f(absl::GetFlag(FLAGS_json));
+  f << j.dump(2) << "\n";
+}
+
+// Every (decode mode, reuse, batch) run, into out["runs"] (the JSON is rewritten after each run
+// so a run cut short by a timeout leaves what it had) and one table line each. False if any
+// run failed.
+bool RunAll(const BenchRuns& runs_wanted, BenchModel& m, Backend& backend, int device_index,
+            nlohmann::json& out, std::vector<std::string>& table) {
+  nlohmann::json runs = nlohmann::json::array();
+  bool ok = true;
+  for (const auto& [decode_name, decode_mode] : runs_wanted.decodes) {
+    for (const ReuseSetting& r : runs_wanted.reuses) {
+      for (int batch : runs_wanted.batches) {
+        DeviceMemory run_mem;
+        run_mem.device = device_index;
+        absl::StatusOr<RunResult> rr = RunOne(*m.model, backend, m.costs, r, decode_name,
+                                              decode_mode, batch, runs_wanted.steps,
+                                              runs_wanted.warmup, run_mem);
+        const std::string label = absl::StrCat(r.name, "/", decode_name);
+        if (!rr.ok()) {
+          std::cerr << "vla-bench: " << label << " batch " << batch << ": " << rr.status() << "\n";
+          runs.push_back({{"reuse", r.name}, {"decode", decode_name}, {"batch", batch},
+                          {"error", rr.status().ToString()}});
+          ok = false;
+          continue;
+        }
+        runs.push_back(rr->json);
+        table.push_back(absl::StrFormat(
+            "%-22s %5d %10.2f %10.2f %10.2f %8.2fx %10.1f %8.1f %6.2f", label, batch, rr->step_p50,
+            rr->total_p50, rr->floor_step, rr->floor_step > 0 ? rr->step_p50 / rr->floor_step : 0.0,
+            rr->actions_per_s, rr->reused_mean,
+            rr->json["decode_passes_per_step_mean"].get<double>()));
+        if (!absl::GetFlag(FLAGS_json).empty()) {
+          nlohmann::json partial = out;
+          partial["runs"] = runs;
+          WriteJson(partial);
+        }
+      }
+    }
+  }
+  out["runs"] = runs;
+  return ok;
+}
+
+// Live sessions held at once: KV caches allocated until the count or the memory runs out.
+nlohmann::json HoldSessions(int want, Backend& backend, const checkpoint::LlamaConfig& t,
+                            const KvShape& kv, DeviceMemory& mem) {
+  auto pool = kv_cache::KvPool::Create(&backend, int64_t{1} << 62);
+  std::vector<std::unique_ptr<kv_cache::KvCache>> held;
+  std::string stop = "all allocated";
+  for (int i = 0; i < want; ++i) {
+    auto cache = pool->Acquire(t.num_hidden_layers, kv.capacity, kv.kv_dim);
+    if (!cache.ok()) {
+      stop = cache.status().ToString();
+      break;
+    }
+    held.push_back(std::move(*cache));
+  }
+  const absl::Status sync = backend.Synchronize();
+  std::fprintf(stderr, "vla-bench: held %zu of %d sessions' KV caches at once (%.1f GB)\n",
+               held.size(), want, pool->used_bytes() / 1e9);
+  return {{"requested", want},
+          {"held", held.size()},
+          {"kv_bytes_held", static_cast<double>(pool->used_bytes())},
+          {"device_used_bytes", mem.used_now()},
+          {"stopped_by", sync.ok() ? stop : sync.ToString()}};
+}
+
+void PrintTable(const std::string& card, const Backend& backend, const KvShape& kv,
+                const std::vector<std::string>& table) {
+  const double card_mem = absl::GetFlag(FLAGS_card_memory_bytes);
+  std::printf("vla-bench: %s, %s, prompt %d positions, KV %.2f MB/session (%.0f sessions in %.0f GB "
+              "from KV bytes alone)\n",
+              card.c_str(), backend.name().c_str(), kv.prompt_length, kv.bytes / 1e6,
+              std::floor(card_mem / kv.bytes), card_mem / 1e9);
+  std::printf("%-22s %5s %10s %10s %10s %9s %10s %8s %6s\n", "reuse/decode", "batch", "step_p50",
+              "total_p50", "floor_ms", "x_floor", "actions/s", "reused", "passes");
+  for (const auto& line : table) std::printf("%s\n", line.c_str());
+}
+
+int Main(int argc, char** argv) {
+  std::string command;
+  for (int i = 0; i < argc; ++i) absl::StrAppend(&command, i ? " " : "", argv[i]);
+  vla::SetProgramUsage(
+      "vla-bench [--device=cpu|cuda[:N]] [--batch=1,8,16,32] [--steps=N] [--warmup=N] "
+      "[--reuse=none,infoentropy,fixed:F] [--tiny] [--json=PATH]");
+  absl::ParseCommandLine(argc, argv);
+  const auto fail = [](const Failure& f) {
+    std::cerr << "vla-bench: " << f.message << "\n";
+    return f.exit_code;
+  };
+  BenchRuns runs;
+  if (std::optional<Failure> f = ParseRuns(runs)) return fail(*f);
+  const std::string device = absl::GetFlag(FLAGS_device);
+  int device_index = 0;
+  std::variant<std::unique_ptr<Backend>, Failure> made = MakeBenchBackend(device, &device_index);
+  if (const Failure* f = std::get_if<Failure>(&made)) return fail(*f);
+  std::unique_ptr<Backend> backend = std::get<std::unique_ptr<Backend>>(std::move(made));
+  DeviceMemory mem;
+  mem.device = device_index;
+  const double used_before = mem.used_now();
+  absl::StatusOr<BenchModel> model = MakeBenchModel(*backend);
+  if (!model.ok()) return fail({1, model.status().ToString()});
+  const double used_after_weights = mem.used_now();
+
+  const KvShape kv = SessionKv(model->cfg, *backend);
+  std::string card = CardName(device, device_index);
+  if (card.empty()) card = absl::GetFlag(FLAGS_card);
+  if (card.empty()) card = device == "cpu" ? "cpu" : "unknown";
+  nlohmann::json out = DescribeSetup(command, device, card, *backend, *model, kv);
   if (mem.available || used_after_weights > 0) {
     out["device_memory"] = {{"used_before_weights_bytes", used_before},
                             {"used_after_weights_bytes", used_after_weights}};
   }
-  {
-    rusage ru{};
-    getrusage(RUSAGE_SELF, &ru);
-    out["host_peak_rss_bytes_after_weights"] = static_cast<double>(ru.ru_maxrss) * 1024.0;
-  }
+  out["host_peak_rss_bytes_after_weights"] = PeakRssBytes();
 
-  nlohmann::json runs = nlohmann::json::array();
   std::vector<std::string> table;
-  bool failed = false;
-  std::vector<std::pair<std::string, openvla::DecodeMode>> decodes;
-  for (const std::string& d : absl::GetFlag(FLAGS_decode)) {
-    auto m = ParseDecodeMode(d);
-    if (!m.ok()) {
-      std::cerr << "vla-bench: " << m.status().message() << "\n";
-      return 2;
-    }
-    decodes.push_back({d, *m});
-  }
-  for (const auto& [decode_name, decode_mode] : decodes) {
-  for (const ReuseSetting& r : reuses) {
-    for (int B : batches) {
-      DeviceMemory run_mem;
-      run_mem.device = device_index;
-      auto rr = RunOne(*model, *backend, costs, r, decode_name, decode_mode, B, steps, warmup,
-                       run_mem);
-      const std::string label = absl::StrCat(r.name, "/", decode_name);
-      if (!rr.ok()) {
-        std::cerr << "vla-bench: " << label << " batch " << B << ": " << rr.status() << "\n";
-        runs.push_back({{"reuse", r.name}, {"decode", decode_name}, {"batch", B},
-                        {"error", rr.status().ToString()}});
-        failed = true;
-        continue;
-      }
-      runs.push_back(rr->json);
-      table.push_back(absl::StrFormat("%-22s %5d %10.2f %10.2f %10.2f %8.2fx %10.1f %8.1f %6.2f",
-                                      label, B, rr->step_p50, rr->total_p50, rr->floor_step,
-                                      rr->floor_step > 0 ? rr->step_p50 / rr->floor_step : 0.0,
-                                      rr->actions_per_s, rr->reused_mean,
-                                      rr->json["decode_passes_per_step_mean"].get<double>()));
-      // Write after every run so a run cut short by a timeout leaves what it had.
-      if (!absl::GetFlag(FLAGS_json).empty()) {
-        nlohmann::json partial = out;
-        partial["runs"] = runs;
-        std::ofstream f(absl::GetFlag(FLAGS_json));
-        f << partial.dump(2) << "\n";
-      }
-    }
-  }
-  }
-  // Live sessions held at once: KV caches allocated until the count or the memory runs out.
+  const bool ok = RunAll(runs, *model, *backend, device_index, out, table);
   if (const int want = absl::GetFlag(FLAGS_hold_sessions); want > 0) {
-    auto pool = kv_cache::KvPool::Create(backend.get(), int64_t{1} << 62);
-    std::vector<std::unique_ptr<kv_cache::KvCache>> held;
-    std::string stop = "all allocated";
-    for (int i = 0; i < want; ++i) {
-      auto kv = pool->Acquire(t.num_hidden_layers, capacity, kvd);
-      if (!kv.ok()) {
-        stop = kv.status().ToString();
-        break;
-      }
-      held.push_back(std::move(*kv));
-    }
-    const absl::Status sync = backend->Synchronize();
-    out["held_sessions"] = {{"requested", want},
-                            {"held", held.size()},
-                            {"kv_bytes_held", static_cast<double>(pool->used_bytes())},
-                            {"device_used_bytes", mem.used_now()},
-                            {"stopped_by", sync.ok() ? stop : sync.ToString()}};
-    std::fprintf(stderr, "vla-bench: held %zu of %d sessions' KV caches at once (%.1f GB)\n",
-                 held.size(), want, pool->used_bytes() / 1e9);
+    out["held_sessions"] = HoldSessions(want, *backend, model->cfg.text, kv, mem);
   }
-  out["runs"] = runs;
   const Backend::GraphStats gs = backend->graph_stats();
   out["graph_scopes"] = {{"captures", gs.captures}, {"replays", gs.replays}, {"aborts", gs.aborts}};
-  {
-    rusage ru{};
-    getrusage(RUSAGE_SELF, &ru);
-    out["host_peak_rss_bytes"] = static_cast<double>(ru.ru_maxrss) * 1024.0;
-  }
+  out["host_peak_rss_bytes"] = PeakRssBytes();
   if (!absl::GetFlag(FLAGS_json).empty()) {
     std::ofstream f(absl::GetFlag(FLAGS_json));
     f << out.dump(2) << "\n";
-    if (!f) {
-      std::cerr << "vla-bench: could not write " << absl::GetFlag(FLAGS_json) << "\n";
-      return 1;
-    }
+    if (!f) return fail({1, absl::StrCat("could not write ", absl::GetFlag(FLAGS_json))});
   }
-  std::printf("vla-bench: %s, %s, prompt %d positions, KV %.2f MB/session (%.0f sessions in %.0f GB "
-              "from KV bytes alone)\n",
-              card.c_str(), backend->name().c_str(), n, kv_bytes / 1e6,
-              std::floor(card_mem / kv_bytes), card_mem / 1e9);
-  std::printf("%-22s %5s %10s %10s %10s %9s %10s %8s %6s\n", "reuse/decode", "batch", "step_p50",
-              "total_p50", "floor_ms", "x_floor", "actions/s", "reused", "passes");
-  for (const auto& line : table) std::printf("%s\n", line.c_str());
-  return failed ? 1 : 0;
+  PrintTable(card, *backend, kv, table);
+  return ok ? 0 : 1;
 }
 
 }  // namespace

@@ -450,24 +450,6 @@ struct OpenVlaModel::Impl {
       }
     }
     Dump("llm.inputs_embeds", x);
-    {
-      int64_t off = 0;
-      for (size_t i = 0; i < items.size(); ++i) {
-        InStepPruning* pr = items[i].pruning;
-        if (pr != nullptr && pr->on_inputs) {
-          const int nt = static_cast<int>(items[i].text_ids.size()) - 1;
-          std::vector<float> vis(static_cast<size_t>(kNumVisualTokens) * d),
-              text(static_cast<size_t>(nt) * d);
-          RETURN_IF_ERROR(be->Download(x.RowSlice(off + 1, off + 1 + kNumVisualTokens), vis));
-          RETURN_IF_ERROR(
-              be->Download(x.RowSlice(off + 1 + kNumVisualTokens, off + prompt_len[i]), text));
-          ASSIGN_OR_RETURN(pr->decision_rows, pr->on_inputs(vis, text, nt, static_cast<int>(d)));
-          RETURN_IF_ERROR(ValidateDecisionRows(items[i], pr->decision_rows));
-        }
-        off += total_len[i];
-      }
-    }
-
     std::vector<StatsAccumulators> acc(items.size());
     for (size_t i = 0; i < items.size(); ++i) {
       PrefillItem& it = items[i];
@@ -487,6 +469,32 @@ struct OpenVlaModel::Impl {
         if (it.capture->layer_entropy) {
           ASSIGN_OR_RETURN(acc[i].entropy, Alloc(L, nt));
         }
+      }
+    }
+    {
+      // The input rows (host) for an item's on_inputs hook and its input_embeddings capture.
+      int64_t off = 0;
+      for (size_t i = 0; i < items.size(); ++i) {
+        InStepPruning* pr = items[i].pruning;
+        const bool hook = pr != nullptr && pr->on_inputs;
+        const bool keep = items[i].capture != nullptr && items[i].capture->input_embeddings;
+        if (hook || keep) {
+          const int nt = static_cast<int>(items[i].text_ids.size()) - 1;
+          std::vector<float> vis(static_cast<size_t>(kNumVisualTokens) * d),
+              text(static_cast<size_t>(nt) * d);
+          RETURN_IF_ERROR(be->Download(x.RowSlice(off + 1, off + 1 + kNumVisualTokens), vis));
+          RETURN_IF_ERROR(
+              be->Download(x.RowSlice(off + 1 + kNumVisualTokens, off + prompt_len[i]), text));
+          if (hook) {
+            ASSIGN_OR_RETURN(pr->decision_rows, pr->on_inputs(vis, text, nt, static_cast<int>(d)));
+            RETURN_IF_ERROR(ValidateDecisionRows(items[i], pr->decision_rows));
+          }
+          if (keep) {
+            items[i].stats.visual_embeds = std::move(vis);
+            items[i].stats.text_embeds = std::move(text);
+          }
+        }
+        off += total_len[i];
       }
     }
     std::vector<std::vector<double>> attn_pairs(items.size(), std::vector<double>(L, 0.0));

@@ -28,7 +28,7 @@ struct ReusePlan {
   }
 };
 
-// Which attention statistics the prefill captures for the next step's policy. All of them are
+// Which statistics the prefill captures for the next step's policy. The attention ones are
 // computed for the text query rows only (positions after the image), never the full prompt map.
 struct AttentionCapture {
   bool text_to_vision_mean = false;  // mean over all layers and heads, [|W| x 256]
@@ -36,6 +36,7 @@ struct AttentionCapture {
   bool layer_entropy = false;        // per layer: mean over text rows of the entropy of the
                                      // head-averaged distribution over all visible keys
   bool last_row_layers = false;      // for `layers`: also the last text row's head-mean [256]
+  bool input_embeddings = false;     // the item's input rows (AttentionStats::visual_embeds)
 };
 
 struct AttentionStats {
@@ -44,6 +45,9 @@ struct AttentionStats {
   std::vector<int> layers;                         // as requested
   std::vector<std::vector<float>> layer_text_to_vision;  // per requested layer, num_text x 256
   std::vector<float> layer_entropy;                // num_layers (empty unless requested)
+  // input_embeddings: host copies of the prefill's input rows, row-major: the projector's
+  // visual rows [256 x hidden] and the text embeddings after BOS [|W| x hidden].
+  std::vector<float> visual_embeds, text_embeds;
 };
 
 }  // namespace vla::openvla

@@ -7,7 +7,7 @@
 #include "clients/synthetic_episode.h"
 #include "engine/openvla/preprocess.h"
 
-namespace vla::server::test {
+namespace vla::test {
 
 // Frame `step` of the synthetic episode, `side` x `side` RGB.
 inline openvla::RgbImage SyntheticRgbFrame(int step, int side = 224) {
@@ -19,4 +19,4 @@ inline openvla::RgbImage SyntheticRgbFrame(int step, int side = 224) {
   return im;
 }
 
-}  // namespace vla::server::test
+}  // namespace vla::test

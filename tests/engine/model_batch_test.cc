@@ -253,3 +253,54 @@ TEST_F(ModelBatchTest, AttentionCaptureShapesAndRanges) {
 
 }  // namespace
 }  // namespace vla::openvla
+
+namespace vla::openvla {
+namespace {
+
+// AttentionCapture::input_embeddings: each item's own input rows, as the debug dump of
+// "llm.inputs_embeds" holds them, in a batch whose first item feeds a draft along (its rows
+// come after the prompt's and are not part of the embeddings).
+TEST_F(ModelBatchTest, InputEmbeddingsAreEachItemsOwnRows) {
+  std::unique_ptr<Session> a = NewSession("pick up the bowl");
+  std::unique_ptr<Session> b = NewSession("open the top drawer of the cabinet");
+  a->decode_mode = DecodeMode::kVerifyInPrefill;
+  const int vocab = pipe_->info().vocab;
+  for (int k = 0; k < kActionTokens; ++k) a->previous_tokens.push_back(vocab - 1 - k);
+  std::vector<float> dumped;
+  int64_t hidden = 0;
+  pipe_->model().set_dump([&](std::string_view name, const Tensor& t) {
+    if (name != "llm.inputs_embeds") return;
+    dumped.resize(static_cast<size_t>(t.numel()));
+    hidden = t.cols();
+    ASSERT_TRUE(pipe_->model().backend()->Download(t, dumped).ok());
+  });
+  const RgbImage im0 = RandomImage(21), im1 = RandomImage(22);
+  AttentionCapture want;
+  want.input_embeddings = true;
+  const StepInput in[2] = {{a.get(), &im0, nullptr, &want}, {b.get(), &im1, nullptr, &want}};
+  StepResult r[2];
+  const absl::Status st = pipe_->Step(in, r);
+  pipe_->model().set_dump(nullptr);
+  ASSERT_TRUE(st.ok()) << st;
+  ASSERT_EQ(hidden, pipe_->info().llm_hidden);
+  const int64_t rows_a = a->prompt_length + kActionTokens - 1;  // the prompt and the draft
+  const int64_t first_row[2] = {0, rows_a};
+  const Session* sessions[2] = {a.get(), b.get()};
+  for (int i = 0; i < 2; ++i) {
+    const float* base = dumped.data() + first_row[i] * hidden;
+    const std::vector<float> visual(base + hidden, base + (1 + kNumVisualTokens) * hidden);
+    const std::vector<float> text(base + (1 + kNumVisualTokens) * hidden,
+                                  base + sessions[i]->prompt_length * hidden);
+    EXPECT_EQ(r[i].stats.visual_embeds, visual) << "item " << i;
+    EXPECT_EQ(r[i].stats.text_embeds, text) << "item " << i;
+  }
+  EXPECT_EQ(dumped.size(),
+            static_cast<size_t>((rows_a + b->prompt_length) * hidden));  // both items' rows
+
+  const StepResult none = Step1(b.get(), im1, nullptr, nullptr);  // not asked: not kept
+  EXPECT_TRUE(none.stats.visual_embeds.empty());
+  EXPECT_TRUE(none.stats.text_embeds.empty());
+}
+
+}  // namespace
+}  // namespace vla::openvla

@@ -1,4 +1,4 @@
-// In-step pruning (FastV C.1, SparseVLM C.2) through the server's planner (PlanStep,
+// In-step pruning (FastV C.1, SparseVLM C.2) through the episode planner (PlanStep,
 // MakeInStepPruning) and the real engine on the embedded tiny model:
 //   - FastV drops exactly the visual tokens that layer K-1's head-mean attention of the last
 //     prompt row ranks lowest, in the same step (checked against a full prefill's capture of
@@ -20,10 +20,10 @@
 #include "engine/openvla/model.h"
 #include "engine/openvla/pipeline.h"
 #include "selection/policy.h"
-#include "server/step_planner.h"
+#include "episode/step_planner.h"
 #include "tests/common/synthetic_rgb_frame.h"
 
-namespace vla::server {
+namespace vla::episode {
 namespace {
 
 using selection::PolicyKind;
@@ -227,4 +227,4 @@ TEST_F(InStepPruningTest, AHookChangingTheLayersAlreadyComputedIsAnError) {
 }
 
 }  // namespace
-}  // namespace vla::server
+}  // namespace vla::episode

@@ -1,6 +1,6 @@
 // Exactness of token reuse over whole episodes, through the server's own planning code
-// (server/step_planner.h: the code EngineWorker runs) and the real engine on the embedded tiny
-// model:
+// (episode/step_planner.h: the code the episode table runs) and the real engine on the embedded
+// tiny model:
 //   - reuse off is a full recompute, bit for bit (policy none, and every reuse policy when no
 //     token is static);
 //   - identical consecutive frames with reuse on give the full-recompute logits (<= 1e-5
@@ -22,10 +22,10 @@
 #include "engine/openvla/pipeline.h"
 #include "selection/flops.h"
 #include "selection/policy.h"
-#include "server/step_planner.h"
+#include "episode/step_planner.h"
 #include "tests/common/synthetic_rgb_frame.h"
 
-namespace vla::server {
+namespace vla::episode {
 namespace {
 
 using selection::PolicyKind;
@@ -55,15 +55,6 @@ class ReuseExactnessTest : public ::testing::Test {
     auto p = openvla::Pipeline::Create(o, MakeCpuBackend());
     ASSERT_TRUE(p.ok()) << p.status() << " (build the vla_tiny_model target)";
     pipe_ = p->release();
-    // The worker's way of reading a step's input embeddings (SparseVLM's raters).
-    pipe_->model().set_dump([](std::string_view name, const Tensor& t) {
-      if (name != "llm.inputs_embeds") return;
-      std::vector<float> host(static_cast<size_t>(t.numel()));
-      ASSERT_TRUE(pipe_->model().backend()->Download(t, host).ok());
-      const int64_t d = t.cols();
-      embeds_visual_->assign(host.begin() + d, host.begin() + (1 + kVisual) * d);
-      embeds_text_->assign(host.begin() + (1 + kVisual) * d, host.end());
-    });
   }
   static void TearDownTestSuite() {
     delete pipe_;
@@ -103,7 +94,7 @@ class ReuseExactnessTest : public ::testing::Test {
                                          std::span<openvla::StepResult>(&out.result, 1),
                                          /*keep_logits=*/true);
       EXPECT_TRUE(s.ok()) << s;
-      CommitStep(out.plan, out.result, frame, *embeds_visual_, *embeds_text_, state_);
+      CommitStep(out.plan, out.result.stats, frame, state_);
       return out;
     }
 
@@ -153,12 +144,8 @@ class ReuseExactnessTest : public ::testing::Test {
   }
 
   static openvla::Pipeline* pipe_;
-  static std::vector<float>* embeds_visual_;
-  static std::vector<float>* embeds_text_;
 };
 openvla::Pipeline* ReuseExactnessTest::pipe_ = nullptr;
-std::vector<float>* ReuseExactnessTest::embeds_visual_ = new std::vector<float>();
-std::vector<float>* ReuseExactnessTest::embeds_text_ = new std::vector<float>();
 
 constexpr PolicyKind kReusePolicies[] = {PolicyKind::kInfoEntropy, PolicyKind::kVisualEntropy,
                                          PolicyKind::kAttentionEntropy, PolicyKind::kStaticCombined,
@@ -307,4 +294,4 @@ TEST_F(ReuseExactnessTest, ReportedFlopsAndRowsAreThoseOfThePlan) {
 }
 
 }  // namespace
-}  // namespace vla::server
+}  // namespace vla::episode

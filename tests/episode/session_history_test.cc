@@ -1,12 +1,12 @@
-// SessionHistory (server/session_history.h): the bounded memory of expired and ended session
+// SessionHistory (episode/session_history.h): the bounded memory of expired and ended session
 // ids behind the "expired" / "has ended" messages.
-#include "server/session_history.h"
+#include "episode/session_history.h"
 
 #include <gtest/gtest.h>
 
 #include <string>
 
-namespace vla::server {
+namespace vla::episode {
 namespace {
 
 using Fate = SessionHistory::Fate;
@@ -61,4 +61,4 @@ TEST(SessionHistoryTest, ForgetAndZeroCapacity) {
 }
 
 }  // namespace
-}  // namespace vla::server
+}  // namespace vla::episode

@@ -13,6 +13,10 @@
 namespace vla::server {
 namespace {
 
+using episode::DecodeModeRow;
+using episode::EpisodeConfig;
+using episode::kDecodeModes;
+using episode::kMaxReuseAgeName;
 using google::protobuf::FieldDescriptor;
 using ::testing::HasSubstr;
 namespace pb = vla::v1;

@@ -1,8 +1,8 @@
 // The ids of sessions that are gone, so that a late call on one can say why instead of
 // "unknown session": expired (its TTL ran out) or ended (EndEpisode, or its stream closed).
 // Bounded: the most recent `capacity` ids are kept, the oldest forgotten first, so a flood of
-// short sessions costs at most capacity * (id + owner) bytes. Not thread-safe: the engine thread
-// owns it.
+// short sessions costs at most capacity * (id + owner) bytes. Not thread-safe: its episode table
+// (episodes.h) owns it.
 #pragma once
 
 #include <cstddef>
@@ -10,7 +10,7 @@
 #include <string>
 #include <unordered_map>
 
-namespace vla::server {
+namespace vla::episode {
 
 class SessionHistory {
  public:
@@ -41,4 +41,4 @@ class SessionHistory {
   std::unordered_map<std::string, Slot> entries_;
 };
 
-}  // namespace vla::server
+}  // namespace vla::episode

@@ -1,11 +1,11 @@
-#include "server/step_planner.h"
+#include "episode/step_planner.h"
 
 #include <algorithm>
 #include <utility>
 
 #include "selection/pruning.h"
 
-namespace vla::server {
+namespace vla::episode {
 namespace {
 
 // The engine's form of a TokenPlan: empty when it skips nothing.
@@ -67,7 +67,7 @@ absl::StatusOr<StepPlan> PlanStep(const EpisodeConfig& config, const ReuseState&
   out.capture.text_to_vision_mean = req.mean_text_to_vision;
   out.capture.layers = req.layers;
   out.capture.layer_entropy = req.layer_entropies;
-  out.capture_embeddings = req.input_embeddings;
+  out.capture.input_embeddings = req.input_embeddings;
   return out;
 }
 
@@ -101,8 +101,7 @@ openvla::InStepPruning MakeInStepPruning(StepPlan& plan) {
   return h;
 }
 
-void CommitStep(const StepPlan& plan, const openvla::StepResult& result, openvla::RgbImage frame,
-                std::vector<float> visual_embeds, std::vector<float> text_embeds,
+void CommitStep(const StepPlan& plan, openvla::AttentionStats stats, openvla::RgbImage frame,
                 ReuseState& state) {
   for (int i = 0; i < openvla::kNumVisualTokens; ++i) {
     const bool reused = plan.plan.skip_from[i] != selection::kNever &&
@@ -111,15 +110,17 @@ void CommitStep(const StepPlan& plan, const openvla::StepResult& result, openvla
   }
   state.prev_frame = std::move(frame);
   state.have_prev = true;
-  state.prev_stats = result.stats;
-  state.prev_entropies.assign(result.stats.layer_entropy.begin(), result.stats.layer_entropy.end());
-  if (plan.capture_embeddings) {
-    state.prev_visual_embeds = std::move(visual_embeds);
-    state.prev_text_embeds = std::move(text_embeds);
+  state.prev_entropies.assign(stats.layer_entropy.begin(), stats.layer_entropy.end());
+  if (plan.capture.input_embeddings) {
+    state.prev_visual_embeds = std::move(stats.visual_embeds);
+    state.prev_text_embeds = std::move(stats.text_embeds);
   } else {
     state.prev_visual_embeds.clear();
     state.prev_text_embeds.clear();
   }
+  stats.visual_embeds.clear();  // kept once, above
+  stats.text_embeds.clear();
+  state.prev_stats = std::move(stats);
   state.next_t++;
   state.force_full = false;
 }
@@ -134,4 +135,4 @@ std::vector<int> SkippedTokens(const selection::TokenPlan& plan) {
   return out;
 }
 
-}  // namespace vla::server
+}  // namespace vla::episode

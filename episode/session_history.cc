@@ -1,6 +1,6 @@
-#include "server/session_history.h"
+#include "episode/session_history.h"
 
-namespace vla::server {
+namespace vla::episode {
 
 void SessionHistory::Remember(const std::string& id, Fate fate, std::string owner) {
   if (capacity_ == 0) return;
@@ -25,4 +25,4 @@ void SessionHistory::Forget(const std::string& id) {
   entries_.erase(it);
 }
 
-}  // namespace vla::server
+}  // namespace vla::episode

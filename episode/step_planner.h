@@ -1,9 +1,9 @@
-// The reuse side of one Step, shared by the engine worker and the tests: what a session keeps
-// between steps (ReuseState), how a step's plan is made from it (PlanStep), and how the state
-// moves on once the engine ran the step (CommitStep) or failed it (MarkStepFailed). Pure
-// functions over plain structs: no gRPC, no threads, no backend calls.
+// The reuse side of one Step, shared by the episode table (episodes.h), vla-bench and the
+// tests: what a session keeps between steps (ReuseState), how a step's plan is made from it
+// (PlanStep), and how the state moves on once the engine ran the step (CommitStep) or failed it
+// (MarkStepFailed). Pure functions over plain structs: no gRPC, no threads, no backend calls.
 //
-// Invariants the worker relies on (and tests/episode/reuse_exactness_test.cc checks):
+// Invariants the episode table relies on (and tests/episode/reuse_exactness_test.cc checks):
 //   - the state changes only in CommitStep / MarkStepFailed, so a step that fails before the
 //     engine runs (selection error) or a retried timestep leaves it as it was;
 //   - after MarkStepFailed the next plan is a full prefill (the KV cache may be partly
@@ -20,9 +20,9 @@
 #include "engine/openvla/reuse_plan.h"
 #include "selection/policy.h"
 #include "selection/token_plan.h"
-#include "server/episode_types.h"
+#include "episode/episode_types.h"
 
-namespace vla::server {
+namespace vla::episode {
 
 struct ReuseState {
   int next_t = 0;           // the timestep the next new Step carries (= committed steps)
@@ -47,8 +47,8 @@ struct PlanShape {
 struct StepPlan {
   selection::TokenPlan plan;          // what selection decided (diagnostics included)
   openvla::ReusePlan reuse;           // the engine's form of `plan`; empty: full prefill
-  openvla::AttentionCapture capture;  // statistics the next step's plan reads
-  bool capture_embeddings = false;    // the worker must keep this step's input embeddings
+  // What the prefill captures for the next step's plan (input_embeddings: SparseVLM's).
+  openvla::AttentionCapture capture;
   // FastV / SparseVLM in-step (PruneAttention::kCurrentStep): `plan` has stages the engine
   // applies inside the prefill (MakeInStepPruning); `plan` and `reuse` then hold the drops.
   bool in_step = false;
@@ -67,11 +67,10 @@ absl::StatusOr<StepPlan> PlanStep(const EpisodeConfig& config, const ReuseState&
 // where it is until the step ran.
 openvla::InStepPruning MakeInStepPruning(StepPlan& plan);
 
-// After the engine ran `plan` on `frame` and produced `result`: the frame, statistics and
-// reuse ages move into `state`, next_t advances and force_full clears. `visual_embeds` /
-// `text_embeds` are this step's input embeddings when plan.capture_embeddings (else ignored).
-void CommitStep(const StepPlan& plan, const openvla::StepResult& result, openvla::RgbImage frame,
-                std::vector<float> visual_embeds, std::vector<float> text_embeds,
+// After the engine ran `plan` on `frame` and captured `stats` (StepResult::stats, with the
+// input embeddings when plan.capture.input_embeddings): the frame, statistics and reuse ages
+// move into `state`, next_t advances and force_full clears.
+void CommitStep(const StepPlan& plan, openvla::AttentionStats stats, openvla::RgbImage frame,
                 ReuseState& state);
 
 // After the engine failed a step: the cache may be partly overwritten, so the next step runs
@@ -82,4 +81,4 @@ void MarkStepFailed(ReuseState& state);
 // dropped): the reply's reused_indices.
 std::vector<int> SkippedTokens(const selection::TokenPlan& plan);
 
-}  // namespace vla::server
+}  // namespace vla::episode
