@@ -67,6 +67,103 @@ int Fail(const absl::Status& s) {
   return 1;
 }
 
+// The authenticator --auth_tokens_file asks for (no file: no token required); *num_tokens is
+// how many tokens it holds.
+absl::StatusOr<vla::server::Authenticator> LoadAuthenticator(size_t* num_tokens) {
+  *num_tokens = 0;
+  const std::string path = absl::GetFlag(FLAGS_auth_tokens_file);
+  if (path.empty()) return vla::server::Authenticator();
+  absl::StatusOr<std::vector<vla::server::AuthToken>> tokens =
+      vla::server::LoadAuthTokensFile(path);
+  if (!tokens.ok()) return tokens.status();
+  *num_tokens = tokens->size();
+  return vla::server::Authenticator(*tokens);
+}
+
+absl::StatusOr<std::unique_ptr<vla::openvla::Pipeline>> LoadPipeline(
+    vla::openvla::PipelineOptions* options) {
+  absl::StatusOr<std::unique_ptr<vla::Backend>> backend =
+      vla::MakeBackendFromSpec(absl::GetFlag(FLAGS_device));
+  if (!backend.ok()) return backend.status();
+  options->model_dir = absl::GetFlag(FLAGS_model);
+  options->kv_budget_bytes = absl::GetFlag(FLAGS_kv_cache_budget_bytes);
+  return vla::openvla::Pipeline::Create(*options, std::move(*backend));
+}
+
+vla::server::WorkerOptions WorkerOptionsFromFlags(vla::selection::PolicyKind default_policy) {
+  vla::server::WorkerOptions options;
+  options.max_batch = std::max(1, absl::GetFlag(FLAGS_max_batch));
+  options.session_ttl = std::chrono::seconds(absl::GetFlag(FLAGS_session_ttl_seconds));
+  options.max_sessions = absl::GetFlag(FLAGS_max_sessions);
+  options.default_policy = default_policy;
+  options.reply_thread = absl::GetFlag(FLAGS_reply_thread);
+  return options;
+}
+
+vla::server::ServiceOptions ServiceOptionsFromFlags(const std::string& model_dir,
+                                                    vla::server::Authenticator authenticator) {
+  vla::server::ServiceOptions options;
+  options.image_limits.max_side = absl::GetFlag(FLAGS_max_image_side);
+  options.image_limits.max_pixels = absl::GetFlag(FLAGS_max_image_pixels);
+  options.model_name = std::filesystem::path(model_dir).filename().string();
+  options.authenticator = std::move(authenticator);
+  return options;
+}
+
+// The gRPC server on --listen with the service, health and reflection; the bound "host:port".
+absl::StatusOr<std::unique_ptr<grpc::Server>> StartGrpc(
+    vla::server::PolicyServiceImpl* service,
+    const std::shared_ptr<grpc::ServerCredentials>& credentials, std::string* address) {
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  int bound_port = 0;
+  const std::string listen = absl::GetFlag(FLAGS_listen);
+  builder.AddListeningPort(listen, credentials, &bound_port);
+  builder.SetMaxReceiveMessageSize(
+      static_cast<int>(absl::GetFlag(FLAGS_max_receive_message_bytes)));
+  // Request decompression is off: a compressed request could expand past the size limit.
+  builder.AddChannelArgument(GRPC_ARG_ENABLE_PER_MESSAGE_DECOMPRESSION, 0);
+  builder.RegisterService(service);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (server == nullptr || bound_port == 0) {
+    return absl::UnavailableError(absl::StrCat("cannot listen on ", listen));
+  }
+  *address = absl::StrCat(listen.substr(0, listen.rfind(':')), ":", bound_port);
+  return server;
+}
+
+void PrintBanner(const std::string& grpc_addr, const vla::openvla::PipelineOptions& popts,
+                 const vla::server::EngineWorker& worker, const vla::server::Metrics& metrics,
+                 int64_t kv_budget, size_t num_tokens) {
+  std::fprintf(stderr, "vla-server: serving %s on %s (model %s, device %s), metrics on %s\n",
+               "vla.v1.PolicyService", grpc_addr.c_str(), popts.model_dir.c_str(),
+               worker.model_info().device.c_str(), metrics.bound_address().c_str());
+  std::fprintf(stderr, "vla-server: KV cache budget %.2f GiB%s\n",
+               static_cast<double>(kv_budget) / (1LL << 30),
+               popts.kv_budget_bytes == 0 ? " (auto)" : "");
+  const bool tls = !absl::GetFlag(FLAGS_tls_cert).empty();
+  std::fprintf(stderr, "vla-server: gRPC port: %s%s, %s\n", tls ? "TLS" : "plaintext",
+               absl::GetFlag(FLAGS_tls_client_ca).empty() ? "" : ", client certificates required",
+               num_tokens > 0 ? absl::StrCat("bearer tokens required (", num_tokens, ")").c_str()
+                              : "no bearer token required");
+  if (num_tokens > 0 && !tls) {
+    std::fprintf(stderr,
+                 "vla-server: warning: bearer tokens over plaintext gRPC (use --tls_cert "
+                 "unless a TLS proxy or loopback carries the traffic)\n");
+  }
+}
+
+// --ready_file, written atomically once serving.
+void WriteReadyFile(const std::string& grpc_addr, const vla::server::Metrics& metrics) {
+  const std::string ready = absl::GetFlag(FLAGS_ready_file);
+  if (ready.empty()) return;
+  const std::string tmp = ready + ".tmp";
+  std::ofstream(tmp) << "{\"grpc\": \"" << grpc_addr << "\", \"metrics\": \""
+                     << metrics.bound_address() << "\"}\n";
+  std::filesystem::rename(tmp, ready);
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -80,24 +177,13 @@ int main(int argc, char** argv) {
                                                          absl::GetFlag(FLAGS_tls_key),
                                                          absl::GetFlag(FLAGS_tls_client_ca)});
   if (!credentials.ok()) return Fail(credentials.status());
-  vla::server::Authenticator authenticator;
   size_t num_tokens = 0;
-  if (const std::string path = absl::GetFlag(FLAGS_auth_tokens_file); !path.empty()) {
-    auto tokens = vla::server::LoadAuthTokensFile(path);
-    if (!tokens.ok()) return Fail(tokens.status());
-    num_tokens = tokens->size();
-    authenticator = vla::server::Authenticator(*tokens);
-  }
-
+  absl::StatusOr<vla::server::Authenticator> authenticator = LoadAuthenticator(&num_tokens);
+  if (!authenticator.ok()) return Fail(authenticator.status());
   auto policy = vla::selection::ParsePolicyKind(absl::GetFlag(FLAGS_default_policy));
   if (!policy.ok()) return Fail(policy.status());
-  auto backend = vla::MakeBackendFromSpec(absl::GetFlag(FLAGS_device));
-  if (!backend.ok()) return Fail(backend.status());
-
   vla::openvla::PipelineOptions popts;
-  popts.model_dir = absl::GetFlag(FLAGS_model);
-  popts.kv_budget_bytes = absl::GetFlag(FLAGS_kv_cache_budget_bytes);
-  auto pipeline = vla::openvla::Pipeline::Create(popts, std::move(*backend));
+  auto pipeline = LoadPipeline(&popts);
   if (!pipeline.ok()) return Fail(pipeline.status());
   const int64_t kv_budget = (*pipeline)->kv_budget_bytes();
 
@@ -108,64 +194,20 @@ int main(int argc, char** argv) {
   }
   metrics.SetModelInfo(std::filesystem::path(popts.model_dir).filename().string(),
                        (*pipeline)->info().device);
-
-  vla::server::WorkerOptions wopts;
-  wopts.max_batch = std::max(1, absl::GetFlag(FLAGS_max_batch));
-  wopts.session_ttl = std::chrono::seconds(absl::GetFlag(FLAGS_session_ttl_seconds));
-  wopts.max_sessions = absl::GetFlag(FLAGS_max_sessions);
-  wopts.default_policy = *policy;
-  wopts.reply_thread = absl::GetFlag(FLAGS_reply_thread);
-  vla::server::EngineWorker worker(wopts, std::move(*pipeline), &metrics);
+  vla::server::EngineWorker worker(WorkerOptionsFromFlags(*policy), std::move(*pipeline), &metrics);
   worker.Start();
-
-  vla::server::ServiceOptions sopts;
-  sopts.image_limits.max_side = absl::GetFlag(FLAGS_max_image_side);
-  sopts.image_limits.max_pixels = absl::GetFlag(FLAGS_max_image_pixels);
-  sopts.model_name = std::filesystem::path(popts.model_dir).filename().string();
-  sopts.authenticator = std::move(authenticator);
-  vla::server::PolicyServiceImpl service(sopts, &worker, &metrics);
-
-  grpc::EnableDefaultHealthCheckService(true);
-  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
-  grpc::ServerBuilder builder;
-  int bound_port = 0;
-  const std::string listen = absl::GetFlag(FLAGS_listen);
-  builder.AddListeningPort(listen, *credentials, &bound_port);
-  builder.SetMaxReceiveMessageSize(static_cast<int>(absl::GetFlag(FLAGS_max_receive_message_bytes)));
-  // Request decompression is off: a compressed request could expand past the size limit.
-  builder.AddChannelArgument(GRPC_ARG_ENABLE_PER_MESSAGE_DECOMPRESSION, 0);
-  builder.RegisterService(&service);
-  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
-  if (server == nullptr || bound_port == 0) {
-    return Fail(absl::UnavailableError(absl::StrCat("cannot listen on ", listen)));
-  }
-  const std::string grpc_addr = absl::StrCat(listen.substr(0, listen.rfind(':')), ":", bound_port);
-  std::fprintf(stderr, "vla-server: serving %s on %s (model %s, device %s), metrics on %s\n",
-               "vla.v1.PolicyService", grpc_addr.c_str(), popts.model_dir.c_str(),
-               worker.model_info().device.c_str(), metrics.bound_address().c_str());
-  std::fprintf(stderr, "vla-server: KV cache budget %.2f GiB%s\n",
-               static_cast<double>(kv_budget) / (1LL << 30),
-               popts.kv_budget_bytes == 0 ? " (auto)" : "");
-  const bool tls = !absl::GetFlag(FLAGS_tls_cert).empty();
-  std::fprintf(stderr, "vla-server: gRPC port: %s%s, %s\n", tls ? "TLS" : "plaintext",
-               absl::GetFlag(FLAGS_tls_client_ca).empty() ? "" : ", client certificates required",
-               num_tokens > 0 ? absl::StrCat("bearer tokens required (", num_tokens, ")").c_str()
-                              : "no bearer token required");
-  if (num_tokens > 0 && !tls) {
-    std::fprintf(stderr, "vla-server: warning: bearer tokens over plaintext gRPC (use --tls_cert "
-                         "unless a TLS proxy or loopback carries the traffic)\n");
-  }
-  const std::string ready = absl::GetFlag(FLAGS_ready_file);
-  if (!ready.empty()) {
-    const std::string tmp = ready + ".tmp";
-    std::ofstream(tmp) << "{\"grpc\": \"" << grpc_addr << "\", \"metrics\": \""
-                       << metrics.bound_address() << "\"}\n";
-    std::filesystem::rename(tmp, ready);
-  }
+  vla::server::PolicyServiceImpl service(
+      ServiceOptionsFromFlags(popts.model_dir, *std::move(authenticator)), &worker, &metrics);
+  std::string grpc_addr;
+  absl::StatusOr<std::unique_ptr<grpc::Server>> server =
+      StartGrpc(&service, *credentials, &grpc_addr);
+  if (!server.ok()) return Fail(server.status());
+  PrintBanner(grpc_addr, popts, worker, metrics, kv_budget, num_tokens);
+  WriteReadyFile(grpc_addr, metrics);
   while (!g_stop) std::this_thread::sleep_for(std::chrono::milliseconds(100));
   std::fprintf(stderr, "vla-server: draining\n");
-  server->GetHealthCheckService()->SetServingStatus(false);
+  (*server)->GetHealthCheckService()->SetServingStatus(false);
   worker.Stop();  // queued jobs finish; new ones get UNAVAILABLE
-  server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));
+  (*server)->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));
   return 0;
 }

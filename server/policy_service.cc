@@ -24,9 +24,9 @@ absl::Status CheckSessionMetadata(const grpc::CallbackServerContext& ctx,
   for (auto it = range.first; it != range.second; ++it) {
     const std::string value(it->second.data(), it->second.size());
     if (value != session_id) {
-      return absl::InvalidArgumentError(absl::StrCat("session_id \"", session_id,
-                                                     "\" does not match its ", kSessionIdMetadataKey,
-                                                     " metadata \"", value, "\""));
+      return absl::InvalidArgumentError(
+          absl::StrCat("session_id \"", session_id, "\" does not match its ", kSessionIdMetadataKey,
+                       " metadata \"", value, "\""));
     }
   }
   return absl::OkStatus();
@@ -34,36 +34,35 @@ absl::Status CheckSessionMetadata(const grpc::CallbackServerContext& ctx,
 
 }  // namespace
 
-void FinishRpc(grpc::ServerUnaryReactor* reactor, const char* rpc, const absl::Status& s,
-               Metrics* metrics) {
+void RecordRpc(const char* rpc, const absl::Status& s, Metrics* metrics) {
   if (metrics) metrics->CountRequest(rpc, absl::StatusCodeToString(s.code()));
   if (!s.ok()) {
     std::fprintf(stderr, "rpc=%s code=%s message=\"%s\"\n", rpc,
                  absl::StatusCodeToString(s.code()).c_str(), std::string(s.message()).c_str());
   }
-  reactor->Finish(ToGrpcStatus(s));
+}
+
+absl::StatusOr<std::string> UnaryRpc::Admit(const google::protobuf::Message* request,
+                                            const std::string* session_id) const {
+  absl::StatusOr<std::string> identity = authenticator_->Identify(*ctx_);
+  if (!identity.ok()) return identity.status();
+  if (request != nullptr) {
+    if (absl::Status s = CheckUtf8(*request); !s.ok()) return s;
+  }
+  if (session_id != nullptr) {
+    if (absl::Status s = CheckSessionMetadata(*ctx_, *session_id); !s.ok()) return s;
+  }
+  return identity;
+}
+
+grpc::ServerUnaryReactor* UnaryRpc::Finish(const absl::Status& s) const {
+  RecordRpc(name_, s, metrics_);
+  reactor_->Finish(ToGrpcStatus(s));
+  return reactor_;
 }
 
 PolicyServiceImpl::PolicyServiceImpl(ServiceOptions options, EngineWorker* worker, Metrics* metrics)
     : options_(std::move(options)), worker_(worker), metrics_(metrics) {}
-
-bool PolicyServiceImpl::Admit(grpc::CallbackServerContext* ctx, grpc::ServerUnaryReactor* reactor,
-                              const char* rpc, std::string* identity) const {
-  absl::StatusOr<std::string> id = Identify(*ctx);
-  if (!id.ok()) {
-    FinishRpc(reactor, rpc, id.status(), metrics_);
-    return false;
-  }
-  *identity = std::move(*id);
-  return true;
-}
-
-bool PolicyServiceImpl::CheckStrings(const google::protobuf::Message& request,
-                                     grpc::ServerUnaryReactor* reactor, const char* rpc) const {
-  absl::Status s = CheckUtf8(request);
-  if (!s.ok()) FinishRpc(reactor, rpc, s, metrics_);
-  return s.ok();
-}
 
 absl::StatusOr<openvla::RgbImage> PolicyServiceImpl::ToFrame(const pb::Image& image,
                                                              double* decode_ms) const {
@@ -91,12 +90,7 @@ absl::StatusOr<EpisodeConfig> PolicyServiceImpl::ToEpisodeConfig(
   return server::ToEpisodeConfig(req, worker_->options().default_policy);
 }
 
-grpc::ServerUnaryReactor* PolicyServiceImpl::GetModelInfo(grpc::CallbackServerContext* ctx,
-                                                          const pb::GetModelInfoRequest*,
-                                                          pb::GetModelInfoResponse* resp) {
-  auto* reactor = ctx->DefaultReactor();
-  std::string identity;
-  if (!Admit(ctx, reactor, "GetModelInfo", &identity)) return reactor;
+void PolicyServiceImpl::FillModelInfo(pb::GetModelInfoResponse* resp) const {
   const openvla::ModelInfo& m = worker_->model_info();
   resp->set_model_name(options_.model_name);
   resp->set_model_dir(m.model_dir);
@@ -116,27 +110,32 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::GetModelInfo(grpc::CallbackServerCo
   resp->set_server_version("0.1.0");
   if (m.unnorm_keys.size() == 1) resp->set_default_unnorm_key(m.unnorm_keys[0]);
   FillParams(selection::PolicyParams{}, 0, resp->mutable_default_params());
-  FinishRpc(reactor, "GetModelInfo", absl::OkStatus(), metrics_);
-  return reactor;
+}
+
+grpc::ServerUnaryReactor* PolicyServiceImpl::GetModelInfo(grpc::CallbackServerContext* ctx,
+                                                          const pb::GetModelInfoRequest*,
+                                                          pb::GetModelInfoResponse* resp) {
+  const UnaryRpc rpc = Begin(ctx, "GetModelInfo");
+  if (absl::StatusOr<std::string> identity = rpc.Admit(); !identity.ok()) {
+    return rpc.Finish(identity.status());
+  }
+  FillModelInfo(resp);
+  return rpc.Finish(absl::OkStatus());
 }
 
 grpc::ServerUnaryReactor* PolicyServiceImpl::Predict(grpc::CallbackServerContext* ctx,
                                                      const pb::PredictRequest* req,
                                                      pb::PredictResponse* resp) {
-  auto* reactor = ctx->DefaultReactor();
-  std::string identity;
-  if (!Admit(ctx, reactor, "Predict", &identity)) return reactor;
-  if (!CheckStrings(*req, reactor, "Predict")) return reactor;
+  const UnaryRpc rpc = Begin(ctx, "Predict");
+  if (absl::StatusOr<std::string> identity = rpc.Admit(req); !identity.ok()) {
+    return rpc.Finish(identity.status());
+  }
   const auto received = Clock::now();
   double decode_ms = 0;
-  auto frame = ToFrame(req->image(), &decode_ms);
-  if (!frame.ok()) {
-    FinishRpc(reactor, "Predict", frame.status(), metrics_);
-    return reactor;
-  }
-  Metrics* metrics = metrics_;
-  worker_->SubmitPredict(req->instruction(), req->unnorm_key(), std::move(*frame), decode_ms,
-                         received, [reactor, resp, metrics](absl::StatusOr<StepReply> r) {
+  absl::StatusOr<openvla::RgbImage> frame = ToFrame(req->image(), &decode_ms);
+  if (!frame.ok()) return rpc.Finish(frame.status());
+  worker_->SubmitPredict(req->instruction(), req->unnorm_key(), *std::move(frame), decode_ms,
+                         received, [rpc, resp](absl::StatusOr<StepReply> r) {
                            if (r.ok()) {
                              pb::StepResponse step;
                              FillStepResponse(*r, &step);
@@ -144,84 +143,64 @@ grpc::ServerUnaryReactor* PolicyServiceImpl::Predict(grpc::CallbackServerContext
                              *resp->mutable_tokens() = step.tokens();
                              *resp->mutable_stats() = step.stats();
                            }
-                           FinishRpc(reactor, "Predict", r.status(), metrics);
+                           rpc.Finish(r.status());
                          });
-  return reactor;
+  return rpc.reactor();
 }
 
 grpc::ServerUnaryReactor* PolicyServiceImpl::StartEpisode(grpc::CallbackServerContext* ctx,
                                                           const pb::StartEpisodeRequest* req,
                                                           pb::StartEpisodeResponse* resp) {
-  auto* reactor = ctx->DefaultReactor();
-  std::string identity;
-  if (!Admit(ctx, reactor, "StartEpisode", &identity)) return reactor;
-  if (!CheckStrings(*req, reactor, "StartEpisode")) return reactor;
-  if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
-    FinishRpc(reactor, "StartEpisode", s, metrics_);
-    return reactor;
-  }
-  auto config = ToEpisodeConfig(*req);
-  if (!config.ok()) {
-    FinishRpc(reactor, "StartEpisode", config.status(), metrics_);
-    return reactor;
-  }
-  config->owner = std::move(identity);
-  Metrics* metrics = metrics_;
-  worker_->SubmitStart(std::move(*config), [reactor, resp, metrics](absl::StatusOr<StartReply> r) {
+  const UnaryRpc rpc = Begin(ctx, "StartEpisode");
+  absl::StatusOr<std::string> identity = rpc.Admit(req, &req->session_id());
+  if (!identity.ok()) return rpc.Finish(identity.status());
+  absl::StatusOr<EpisodeConfig> config = ToEpisodeConfig(*req);
+  if (!config.ok()) return rpc.Finish(config.status());
+  config->owner = *std::move(identity);
+  worker_->SubmitStart(*std::move(config), [rpc, resp](absl::StatusOr<StartReply> r) {
     if (r.ok()) FillStartResponse(*r, resp);
-    FinishRpc(reactor, "StartEpisode", r.status(), metrics);
+    rpc.Finish(r.status());
   });
-  return reactor;
+  return rpc.reactor();
 }
 
 grpc::ServerUnaryReactor* PolicyServiceImpl::Step(grpc::CallbackServerContext* ctx,
                                                   const pb::StepRequest* req,
                                                   pb::StepResponse* resp) {
-  auto* reactor = ctx->DefaultReactor();
-  std::string identity;
-  if (!Admit(ctx, reactor, "Step", &identity)) return reactor;
-  if (!CheckStrings(*req, reactor, "Step")) return reactor;
-  if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
-    FinishRpc(reactor, "Step", s, metrics_);
-    return reactor;
-  }
+  const UnaryRpc rpc = Begin(ctx, "Step");
+  absl::StatusOr<std::string> identity = rpc.Admit(req, &req->session_id());
+  if (!identity.ok()) return rpc.Finish(identity.status());
   const auto received = Clock::now();
   if (req->session_id().empty()) {
-    FinishRpc(reactor, "Step", absl::InvalidArgumentError("session_id is empty"), metrics_);
-    return reactor;
+    return rpc.Finish(absl::InvalidArgumentError("session_id is empty"));
   }
   double decode_ms = 0;
-  auto frame = ToFrame(req->image(), &decode_ms);
-  if (!frame.ok()) {
-    FinishRpc(reactor, "Step", frame.status(), metrics_);
-    return reactor;
-  }
-  Metrics* metrics = metrics_;
-  worker_->SubmitStep(req->session_id(), static_cast<int>(req->timestep()), std::move(*frame),
-                      decode_ms, received, [reactor, resp, metrics](absl::StatusOr<StepReply> r) {
-                        if (r.ok()) FillStepResponse(*r, resp);
-                        FinishRpc(reactor, "Step", r.status(), metrics);
-                      }, std::move(identity));
-  return reactor;
+  absl::StatusOr<openvla::RgbImage> frame = ToFrame(req->image(), &decode_ms);
+  if (!frame.ok()) return rpc.Finish(frame.status());
+  worker_->SubmitStep(
+      req->session_id(), static_cast<int>(req->timestep()), *std::move(frame), decode_ms, received,
+      [rpc, resp](absl::StatusOr<StepReply> r) {
+        if (r.ok()) FillStepResponse(*r, resp);
+        rpc.Finish(r.status());
+      },
+      *std::move(identity));
+  return rpc.reactor();
 }
 
 grpc::ServerUnaryReactor* PolicyServiceImpl::EndEpisode(grpc::CallbackServerContext* ctx,
                                                         const pb::EndEpisodeRequest* req,
                                                         pb::EndEpisodeResponse* resp) {
-  auto* reactor = ctx->DefaultReactor();
-  std::string identity;
-  if (!Admit(ctx, reactor, "EndEpisode", &identity)) return reactor;
-  if (!CheckStrings(*req, reactor, "EndEpisode")) return reactor;
-  if (absl::Status s = CheckSessionMetadata(*ctx, req->session_id()); !s.ok()) {
-    FinishRpc(reactor, "EndEpisode", s, metrics_);
-    return reactor;
-  }
-  Metrics* metrics = metrics_;
-  worker_->SubmitEnd(req->session_id(), [reactor, resp, metrics](absl::StatusOr<EndReply> r) {
-    if (r.ok()) FillEndResponse(*r, resp);
-    FinishRpc(reactor, "EndEpisode", r.status(), metrics);
-  }, std::move(identity));
-  return reactor;
+  const UnaryRpc rpc = Begin(ctx, "EndEpisode");
+  absl::StatusOr<std::string> identity = rpc.Admit(req, &req->session_id());
+  if (!identity.ok()) return rpc.Finish(identity.status());
+  worker_->SubmitEnd(
+      req->session_id(),
+      [rpc, resp](absl::StatusOr<EndReply> r) {
+        if (r.ok()) FillEndResponse(*r, resp);
+        rpc.Finish(r.status());
+      },
+      *std::move(identity));
+  return rpc.reactor();
 }
 
 }  // namespace vla::server

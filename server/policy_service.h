@@ -1,9 +1,10 @@
 // The gRPC PolicyService (callback API). Reactors validate and convert requests into plain
-// structs (server/proto_convert.h), decode images, submit to the EngineWorker and return without blocking; the worker's
-// callbacks finish the RPCs. Protobuf types stop here.
+// structs (server/proto_convert.h), decode images, submit to the EngineWorker and return
+// without blocking; the worker's callbacks finish the RPCs. Protobuf types stop here.
 #pragma once
 
 #include <memory>
+#include <string>
 
 #include "server/auth.h"
 #include "server/engine_worker.h"
@@ -22,6 +23,38 @@ struct ServiceOptions {
   Authenticator authenticator;
 };
 
+// Records an RPC's outcome: the request metric (rpc, code) and, for a failure, one log line.
+void RecordRpc(const char* rpc, const absl::Status& s, Metrics* metrics);
+
+// One unary RPC: its reactor with the preamble every handler runs and the finish. Copyable, so
+// a completion callback carries it.
+class UnaryRpc {
+ public:
+  UnaryRpc(grpc::CallbackServerContext* ctx, const char* name, const Authenticator* authenticator,
+           Metrics* metrics)
+      : ctx_(ctx),
+        reactor_(ctx->DefaultReactor()),
+        name_(name),
+        authenticator_(authenticator),
+        metrics_(metrics) {}
+
+  // The caller's identity (UNAUTHENTICATED when it has none), then, for a `request`, its
+  // strings (CheckUtf8) and, for a `session_id`, the routing metadata (it must name the same
+  // session when present). The identity, or the first error.
+  absl::StatusOr<std::string> Admit(const google::protobuf::Message* request = nullptr,
+                                    const std::string* session_id = nullptr) const;
+  // Records the outcome (RecordRpc) and finishes the RPC; returns the reactor for the handler.
+  grpc::ServerUnaryReactor* Finish(const absl::Status& s) const;
+  grpc::ServerUnaryReactor* reactor() const { return reactor_; }
+
+ private:
+  grpc::CallbackServerContext* ctx_;
+  grpc::ServerUnaryReactor* reactor_;
+  const char* name_;
+  const Authenticator* authenticator_;
+  Metrics* metrics_;
+};
+
 class PolicyServiceImpl final : public vla::v1::PolicyService::CallbackService {
  public:
   PolicyServiceImpl(ServiceOptions options, EngineWorker* worker, Metrics* metrics);
@@ -35,8 +68,7 @@ class PolicyServiceImpl final : public vla::v1::PolicyService::CallbackService {
   grpc::ServerUnaryReactor* StartEpisode(grpc::CallbackServerContext* ctx,
                                          const vla::v1::StartEpisodeRequest* req,
                                          vla::v1::StartEpisodeResponse* resp) override;
-  grpc::ServerUnaryReactor* Step(grpc::CallbackServerContext* ctx,
-                                 const vla::v1::StepRequest* req,
+  grpc::ServerUnaryReactor* Step(grpc::CallbackServerContext* ctx, const vla::v1::StepRequest* req,
                                  vla::v1::StepResponse* resp) override;
   grpc::ServerUnaryReactor* EndEpisode(grpc::CallbackServerContext* ctx,
                                        const vla::v1::EndEpisodeRequest* req,
@@ -55,22 +87,14 @@ class PolicyServiceImpl final : public vla::v1::PolicyService::CallbackService {
   Metrics* metrics() const { return metrics_; }
 
  private:
-  // Identifies the caller into `identity`; when that fails, finishes the RPC with the error
-  // (counted and logged as `rpc`) and returns false.
-  bool Admit(grpc::CallbackServerContext* ctx, grpc::ServerUnaryReactor* reactor, const char* rpc,
-             std::string* identity) const;
-  // CheckUtf8(request); when that fails, finishes the RPC with the error (as Admit) and returns
-  // false.
-  bool CheckStrings(const google::protobuf::Message& request, grpc::ServerUnaryReactor* reactor,
-                    const char* rpc) const;
+  UnaryRpc Begin(grpc::CallbackServerContext* ctx, const char* rpc) const {
+    return UnaryRpc(ctx, rpc, &options_.authenticator, metrics_);
+  }
+  void FillModelInfo(vla::v1::GetModelInfoResponse* resp) const;
 
   ServiceOptions options_;
   EngineWorker* worker_;
   Metrics* metrics_;
 };
-
-// Records the request metric and logs one line for a failed RPC.
-void FinishRpc(grpc::ServerUnaryReactor* reactor, const char* rpc, const absl::Status& s,
-               Metrics* metrics);
 
 }  // namespace vla::server

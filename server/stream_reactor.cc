@@ -79,13 +79,7 @@ class StreamReactor final
 
  private:
   void EndAndFinish(absl::Status status) {
-    Metrics* metrics = service_->metrics();
-    if (metrics) metrics->CountRequest("StreamEpisode", absl::StatusCodeToString(status.code()));
-    if (!status.ok()) {
-      std::fprintf(stderr, "rpc=StreamEpisode code=%s message=\"%s\"\n",
-                   absl::StatusCodeToString(status.code()).c_str(),
-                   std::string(status.message()).c_str());
-    }
+    RecordRpc("StreamEpisode", status, service_->metrics());
     if (session_id_.empty()) {
       Finish(ToGrpcStatus(status));
       return;

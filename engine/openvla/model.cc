@@ -78,38 +78,40 @@ class WeightLoader {
       return backend_->RandomWeight(rows, cols, center, half_width,
                                     seed_ ^ std::hash<std::string>{}(name));
     }
-    const checkpoint::TensorView* t = ckpt_->Find(name);
-    if (t == nullptr) return absl::NotFoundError(absl::StrCat("checkpoint lacks tensor \"", name, "\""));
-    if (t->shape != it->second) {
-      return absl::InvalidArgumentError(absl::StrCat("tensor \"", name, "\" has shape [",
-                                                     absl::StrJoin(t->shape, ", "), "], expected [",
-                                                     absl::StrJoin(it->second, ", "), "]"));
+    const checkpoint::TensorView* view = ckpt_->Find(name);
+    if (view == nullptr) {
+      return absl::NotFoundError(absl::StrCat("checkpoint lacks tensor \"", name, "\""));
     }
-    return backend_->UploadWeight(*t, rows, cols);
+    if (view->shape != it->second) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("tensor \"", name, "\" has shape [", absl::StrJoin(view->shape, ", "),
+                       "], expected [", absl::StrJoin(it->second, ", "), "]"));
+    }
+    return backend_->UploadWeight(*view, rows, cols);
   }
   // Several [rows_i, cols] tensors stacked by rows into one weight, in the order given.
   absl::StatusOr<Tensor> GetStacked(const std::vector<std::pair<std::string, int64_t>>& parts,
                                     int64_t cols) {
     int64_t rows = 0;
-    for (const auto& [name, r] : parts) rows += r;
+    for (const auto& [name, part_rows] : parts) rows += part_rows;
     ASSIGN_OR_RETURN(Tensor out, backend_->Alloc(rows, cols));
     int64_t at = 0;
-    for (const auto& [name, r] : parts) {
-      ASSIGN_OR_RETURN(Tensor part, Get(name, r, cols));
-      backend_->Copy(part, out.RowSlice(at, at + r));
-      at += r;
+    for (const auto& [name, part_rows] : parts) {
+      ASSIGN_OR_RETURN(Tensor part, Get(name, part_rows, cols));
+      backend_->Copy(part, out.RowSlice(at, at + part_rows));
+      at += part_rows;
     }
     RETURN_IF_ERROR(backend_->Synchronize());  // the parts are freed on return
     return out;
   }
 
   absl::StatusOr<Linear> GetLinear(const std::string& prefix, int64_t out, int64_t in, bool bias) {
-    Linear l;
-    ASSIGN_OR_RETURN(l.w, Get(prefix + ".weight", out, in));
+    Linear linear;
+    ASSIGN_OR_RETURN(linear.w, Get(prefix + ".weight", out, in));
     if (bias) {
-      ASSIGN_OR_RETURN(l.b, Get(prefix + ".bias", 1, out));
+      ASSIGN_OR_RETURN(linear.b, Get(prefix + ".bias", 1, out));
     }
-    return l;
+    return linear;
   }
 
  private:
@@ -149,39 +151,42 @@ absl::Status CheckTensorTable(const checkpoint::OpenVlaConfig& cfg, const checkp
   return absl::OkStatus();
 }
 
-absl::StatusOr<VitTower> LoadTower(WeightLoader& wl, const std::string& prefix,
-                                   const checkpoint::VisionTowerConfig& c, std::string dump_name) {
-  VitTower t;
-  t.cfg = c;
-  t.dump_name = std::move(dump_name);
-  const int64_t d = c.embed_dim;
-  if (c.class_token) {
-    ASSIGN_OR_RETURN(t.cls, wl.Get(prefix + "cls_token", 1, d));
+absl::StatusOr<VitTower> LoadTower(WeightLoader& loader, const std::string& prefix,
+                                   const checkpoint::VisionTowerConfig& config,
+                                   std::string dump_name) {
+  VitTower tower;
+  tower.cfg = config;
+  tower.dump_name = std::move(dump_name);
+  const int64_t width = config.embed_dim;
+  if (config.class_token) {
+    ASSIGN_OR_RETURN(tower.cls, loader.Get(prefix + "cls_token", 1, width));
   }
-  if (c.num_registers > 0) {
-    ASSIGN_OR_RETURN(t.reg, wl.Get(prefix + "reg_token", c.num_registers, d));
+  if (config.num_registers > 0) {
+    ASSIGN_OR_RETURN(tower.reg, loader.Get(prefix + "reg_token", config.num_registers, width));
   }
-  ASSIGN_OR_RETURN(t.pos, wl.Get(prefix + "pos_embed", c.num_patches(), d));
-  ASSIGN_OR_RETURN(t.patch, wl.GetLinear(prefix + "patch_embed.proj", d,
-                                         3LL * c.patch_size * c.patch_size, true));
-  for (int i = 0; i <= c.taken_block; ++i) {
-    const std::string p = absl::StrCat(prefix, "blocks.", i, ".");
-    VitBlock b;
-    ASSIGN_OR_RETURN(b.norm1_w, wl.Get(p + "norm1.weight", 1, d));
-    ASSIGN_OR_RETURN(b.norm1_b, wl.Get(p + "norm1.bias", 1, d));
-    ASSIGN_OR_RETURN(b.norm2_w, wl.Get(p + "norm2.weight", 1, d));
-    ASSIGN_OR_RETURN(b.norm2_b, wl.Get(p + "norm2.bias", 1, d));
-    ASSIGN_OR_RETURN(b.qkv, wl.GetLinear(p + "attn.qkv", 3 * d, d, true));
-    ASSIGN_OR_RETURN(b.proj, wl.GetLinear(p + "attn.proj", d, d, true));
-    ASSIGN_OR_RETURN(b.fc1, wl.GetLinear(p + "mlp.fc1", c.mlp_hidden, d, true));
-    ASSIGN_OR_RETURN(b.fc2, wl.GetLinear(p + "mlp.fc2", d, c.mlp_hidden, true));
-    if (c.layer_scale) {
-      ASSIGN_OR_RETURN(b.ls1, wl.Get(p + "ls1.scale_factor", 1, d));
-      ASSIGN_OR_RETURN(b.ls2, wl.Get(p + "ls2.scale_factor", 1, d));
+  ASSIGN_OR_RETURN(tower.pos, loader.Get(prefix + "pos_embed", config.num_patches(), width));
+  ASSIGN_OR_RETURN(tower.patch,
+                   loader.GetLinear(prefix + "patch_embed.proj", width,
+                                    3LL * config.patch_size * config.patch_size, true));
+  for (int i = 0; i <= config.taken_block; ++i) {
+    const std::string block_prefix = absl::StrCat(prefix, "blocks.", i, ".");
+    auto name = [&](const char* suffix) { return block_prefix + suffix; };
+    VitBlock block;
+    ASSIGN_OR_RETURN(block.norm1_w, loader.Get(name("norm1.weight"), 1, width));
+    ASSIGN_OR_RETURN(block.norm1_b, loader.Get(name("norm1.bias"), 1, width));
+    ASSIGN_OR_RETURN(block.norm2_w, loader.Get(name("norm2.weight"), 1, width));
+    ASSIGN_OR_RETURN(block.norm2_b, loader.Get(name("norm2.bias"), 1, width));
+    ASSIGN_OR_RETURN(block.qkv, loader.GetLinear(name("attn.qkv"), 3 * width, width, true));
+    ASSIGN_OR_RETURN(block.proj, loader.GetLinear(name("attn.proj"), width, width, true));
+    ASSIGN_OR_RETURN(block.fc1, loader.GetLinear(name("mlp.fc1"), config.mlp_hidden, width, true));
+    ASSIGN_OR_RETURN(block.fc2, loader.GetLinear(name("mlp.fc2"), width, config.mlp_hidden, true));
+    if (config.layer_scale) {
+      ASSIGN_OR_RETURN(block.ls1, loader.Get(name("ls1.scale_factor"), 1, width));
+      ASSIGN_OR_RETURN(block.ls2, loader.Get(name("ls2.scale_factor"), 1, width));
     }
-    t.blocks.push_back(std::move(b));
+    tower.blocks.push_back(std::move(block));
   }
-  return t;
+  return tower;
 }
 
 // Key mask of one layer for a session's queries over keys [0, num_keys): the visual tokens the
@@ -201,17 +206,18 @@ std::vector<uint8_t> VisibleKeys(const ReusePlan* plan, int layer, int num_keys)
 
 }  // namespace
 
-double PrefillFlops(const checkpoint::LlamaConfig& c, std::span<const int> rows_per_layer,
+double PrefillFlops(const checkpoint::LlamaConfig& config, std::span<const int> rows_per_layer,
                     std::span<const double> attn_pairs_per_layer) {
-  const double d = c.hidden_size, m = c.intermediate_size;
-  const double kv = static_cast<double>(c.num_key_value_heads) * c.head_dim();
-  double f = 0;
-  for (size_t l = 0; l < rows_per_layer.size(); ++l) {
-    const double n = rows_per_layer[l];
-    f += 2 * n * d * (2 * d + 2 * kv) + 2 * n * 3 * d * m;
-    if (l < attn_pairs_per_layer.size()) f += 2 * 2 * attn_pairs_per_layer[l] * d;
+  // The symbols of the formula in model.h: d, kv, m; n_l and a_l per layer.
+  const double d = config.hidden_size, m = config.intermediate_size;
+  const double kv = static_cast<double>(config.num_key_value_heads) * config.head_dim();
+  double flops = 0;
+  for (size_t layer = 0; layer < rows_per_layer.size(); ++layer) {
+    const double n_l = rows_per_layer[layer];
+    flops += 2 * n_l * d * (2 * d + 2 * kv) + 2 * n_l * 3 * d * m;
+    if (layer < attn_pairs_per_layer.size()) flops += 2 * 2 * attn_pairs_per_layer[layer] * d;
   }
-  return f + 2 * d * c.vocab_size;
+  return flops + 2 * d * config.vocab_size;
 }
 
 struct OpenVlaModel::Impl {
@@ -231,88 +237,111 @@ struct OpenVlaModel::Impl {
 
   absl::StatusOr<Tensor> Alloc(int64_t r, int64_t c) { return be->Alloc(r, c); }
 
-  // Runs one tower over B images: pixel planes for this tower → [B * 256, D] patch features.
-  absl::StatusOr<Tensor> RunTower(const VitTower& t, std::span<const std::vector<float>* const> px,
-                                  int channel_offset) {
-    const auto& c = t.cfg;
-    const int64_t B = static_cast<int64_t>(px.size());
-    const int64_t P = c.num_patches(), pre = c.num_prefix_tokens(), T = P + pre, D = c.embed_dim;
+  // One tower's input tokens [B * (prefix + 256), width]: per image its class and register
+  // tokens, then its patches (the planes of this tower at `channel_offset`) projected and
+  // position-embedded.
+  absl::StatusOr<Tensor> EmbedPatches(const VitTower& tower,
+                                      std::span<const std::vector<float>* const> pixels,
+                                      int channel_offset) {
+    const auto& config = tower.cfg;
+    const int64_t batch = static_cast<int64_t>(pixels.size());
+    const int64_t prefix = config.num_prefix_tokens();
+    const int64_t tokens = config.num_patches() + prefix;
     const int64_t plane = static_cast<int64_t>(kImageSize) * kImageSize;
-    ASSIGN_OR_RETURN(Tensor x, Alloc(B * T, D));
-    ASSIGN_OR_RETURN(Tensor img, Alloc(3 * kImageSize, kImageSize));
-    ASSIGN_OR_RETURN(Tensor patches, Alloc(P, 3LL * c.patch_size * c.patch_size));
-    for (int64_t b = 0; b < B; ++b) {
+    ASSIGN_OR_RETURN(Tensor hidden, Alloc(batch * tokens, config.embed_dim));
+    ASSIGN_OR_RETURN(Tensor image, Alloc(3 * kImageSize, kImageSize));
+    ASSIGN_OR_RETURN(Tensor patches,
+                     Alloc(config.num_patches(), 3LL * config.patch_size * config.patch_size));
+    for (int64_t b = 0; b < batch; ++b) {
       RETURN_IF_ERROR(be->Upload(
-          std::span<const float>(px[b]->data() + channel_offset * plane, 3 * plane), img));
-      be->Patchify(img, kImageSize, kImageSize, c.patch_size, patches);
-      Tensor xb = x.RowSlice(b * T, (b + 1) * T);
-      Tensor body = xb.RowSlice(pre, T);
-      be->MatMul(patches, t.patch.w, t.patch.b, body);
-      be->Add(body, t.pos);
-      if (c.class_token) be->Copy(t.cls, xb.RowSlice(0, 1));
-      if (c.num_registers > 0) be->Copy(t.reg, xb.RowSlice(c.class_token ? 1 : 0, pre));
-    }
-    Dump(absl::StrCat("vit.", t.dump_name, ".embed"), x);
-    ASSIGN_OR_RETURN(Tensor h, Alloc(B * T, D));
-    ASSIGN_OR_RETURN(Tensor qkv, Alloc(B * T, 3 * D));
-    ASSIGN_OR_RETURN(Tensor attn, Alloc(B * T, D));
-    ASSIGN_OR_RETURN(Tensor o, Alloc(B * T, D));
-    ASSIGN_OR_RETURN(Tensor mlp, Alloc(B * T, c.mlp_hidden));
-    std::vector<int32_t> pos(T);
-    for (int64_t i = 0; i < T; ++i) pos[i] = static_cast<int32_t>(i);
-    AttentionShape as{c.num_heads, c.num_heads, c.head_dim(),
-                      1.0f / std::sqrt(static_cast<float>(c.head_dim())), false};
-    for (size_t bi = 0; bi < t.blocks.size(); ++bi) {
-      const VitBlock& blk = t.blocks[bi];
-      be->LayerNorm(x, blk.norm1_w, blk.norm1_b, c.norm_eps, h);
-      be->MatMul(h, blk.qkv.w, blk.qkv.b, qkv);
-      for (int64_t b = 0; b < B; ++b) {
-        Tensor s = qkv.RowSlice(b * T, (b + 1) * T);
-        be->Attention(s.ColSlice(0, D), pos, s.ColSlice(D, 2 * D), s.ColSlice(2 * D, 3 * D), {}, as,
-                      attn.RowSlice(b * T, (b + 1) * T));
+          std::span<const float>(pixels[b]->data() + channel_offset * plane, 3 * plane), image));
+      be->Patchify(image, kImageSize, kImageSize, config.patch_size, patches);
+      Tensor item = hidden.RowSlice(b * tokens, (b + 1) * tokens);
+      Tensor body = item.RowSlice(prefix, tokens);
+      be->MatMul(patches, tower.patch.w, tower.patch.b, body);
+      be->Add(body, tower.pos);
+      if (config.class_token) be->Copy(tower.cls, item.RowSlice(0, 1));
+      if (config.num_registers > 0) {
+        be->Copy(tower.reg, item.RowSlice(config.class_token ? 1 : 0, prefix));
       }
-      be->MatMul(attn, blk.proj.w, blk.proj.b, o);
-      if (c.layer_scale) be->MulColumns(o, blk.ls1);
-      be->Add(x, o);
-      be->LayerNorm(x, blk.norm2_w, blk.norm2_b, c.norm_eps, h);
-      be->MatMul(h, blk.fc1.w, blk.fc1.b, mlp);
-      be->Gelu(mlp);
-      be->MatMul(mlp, blk.fc2.w, blk.fc2.b, o);
-      if (c.layer_scale) be->MulColumns(o, blk.ls2);
-      be->Add(x, o);
-      Dump(absl::StrCat("vit.", t.dump_name, ".block", bi, ".out"), x);
     }
-    ASSIGN_OR_RETURN(Tensor out, Alloc(B * P, D));
-    for (int64_t b = 0; b < B; ++b) {
-      be->Copy(x.RowSlice(b * T + pre, (b + 1) * T), out.RowSlice(b * P, (b + 1) * P));
+    Dump(absl::StrCat("vit.", tower.dump_name, ".embed"), hidden);
+    return hidden;
+  }
+
+  // Runs one tower over B images: pixel planes for this tower → [B * 256, width] patch
+  // features (the prefix tokens dropped after the last block).
+  absl::StatusOr<Tensor> RunTower(const VitTower& tower,
+                                  std::span<const std::vector<float>* const> pixels,
+                                  int channel_offset) {
+    const auto& config = tower.cfg;
+    const int64_t batch = static_cast<int64_t>(pixels.size());
+    const int64_t num_patches = config.num_patches(), prefix = config.num_prefix_tokens();
+    const int64_t tokens = num_patches + prefix, width = config.embed_dim;
+    ASSIGN_OR_RETURN(Tensor hidden, EmbedPatches(tower, pixels, channel_offset));
+    ASSIGN_OR_RETURN(Tensor normed, Alloc(batch * tokens, width));
+    ASSIGN_OR_RETURN(Tensor qkv, Alloc(batch * tokens, 3 * width));
+    ASSIGN_OR_RETURN(Tensor attn, Alloc(batch * tokens, width));
+    ASSIGN_OR_RETURN(Tensor projected, Alloc(batch * tokens, width));
+    ASSIGN_OR_RETURN(Tensor mlp, Alloc(batch * tokens, config.mlp_hidden));
+    std::vector<int32_t> positions(tokens);
+    for (int64_t i = 0; i < tokens; ++i) positions[i] = static_cast<int32_t>(i);
+    const AttentionShape shape{config.num_heads, config.num_heads, config.head_dim(),
+                               1.0f / std::sqrt(static_cast<float>(config.head_dim())), false};
+    for (size_t index = 0; index < tower.blocks.size(); ++index) {
+      const VitBlock& block = tower.blocks[index];
+      be->LayerNorm(hidden, block.norm1_w, block.norm1_b, config.norm_eps, normed);
+      be->MatMul(normed, block.qkv.w, block.qkv.b, qkv);
+      for (int64_t b = 0; b < batch; ++b) {
+        const Tensor item = qkv.RowSlice(b * tokens, (b + 1) * tokens);
+        be->Attention(item.ColSlice(0, width), positions, item.ColSlice(width, 2 * width),
+                      item.ColSlice(2 * width, 3 * width), {}, shape,
+                      attn.RowSlice(b * tokens, (b + 1) * tokens));
+      }
+      be->MatMul(attn, block.proj.w, block.proj.b, projected);
+      if (config.layer_scale) be->MulColumns(projected, block.ls1);
+      be->Add(hidden, projected);
+      be->LayerNorm(hidden, block.norm2_w, block.norm2_b, config.norm_eps, normed);
+      be->MatMul(normed, block.fc1.w, block.fc1.b, mlp);
+      be->Gelu(mlp);
+      be->MatMul(mlp, block.fc2.w, block.fc2.b, projected);
+      if (config.layer_scale) be->MulColumns(projected, block.ls2);
+      be->Add(hidden, projected);
+      Dump(absl::StrCat("vit.", tower.dump_name, ".block", index, ".out"), hidden);
+    }
+    ASSIGN_OR_RETURN(Tensor out, Alloc(batch * num_patches, width));
+    for (int64_t b = 0; b < batch; ++b) {
+      be->Copy(hidden.RowSlice(b * tokens + prefix, (b + 1) * tokens),
+               out.RowSlice(b * num_patches, (b + 1) * num_patches));
     }
     return out;
   }
 
-  absl::StatusOr<Tensor> EncodeImages(std::span<const std::vector<float>* const> px) {
-    const int64_t B = static_cast<int64_t>(px.size());
-    for (const auto* p : px) {
-      if (p == nullptr || p->size() != 6ull * kImageSize * kImageSize) {
+  absl::StatusOr<Tensor> EncodeImages(std::span<const std::vector<float>* const> pixels) {
+    const int64_t batch = static_cast<int64_t>(pixels.size());
+    for (const auto* planes : pixels) {
+      if (planes == nullptr || planes->size() != 6ull * kImageSize * kImageSize) {
         return absl::InvalidArgumentError("pixel values must be [6, 224, 224]");
       }
     }
-    const int64_t P = kNumVisualTokens, Dd = cfg.dino.embed_dim, Ds = cfg.siglip.embed_dim;
-    ASSIGN_OR_RETURN(Tensor fd, RunTower(dino, px, 0));
-    ASSIGN_OR_RETURN(Tensor fs, RunTower(siglip, px, 3));
-    Dump("vit.dino.out", fd);
-    Dump("vit.siglip.out", fs);
-    ASSIGN_OR_RETURN(Tensor fused, Alloc(B * P, Dd + Ds));
-    be->Copy(fd, fused.ColSlice(0, Dd));
-    be->Copy(fs, fused.ColSlice(Dd, Dd + Ds));
+    const int64_t rows = batch * kNumVisualTokens;
+    const int64_t dino_width = cfg.dino.embed_dim, siglip_width = cfg.siglip.embed_dim;
+    ASSIGN_OR_RETURN(Tensor dino_features, RunTower(dino, pixels, 0));
+    ASSIGN_OR_RETURN(Tensor siglip_features, RunTower(siglip, pixels, 3));
+    Dump("vit.dino.out", dino_features);
+    Dump("vit.siglip.out", siglip_features);
+    ASSIGN_OR_RETURN(Tensor fused, Alloc(rows, dino_width + siglip_width));
+    be->Copy(dino_features, fused.ColSlice(0, dino_width));
+    be->Copy(siglip_features, fused.ColSlice(dino_width, dino_width + siglip_width));
     Dump("vit.fused", fused);
-    ASSIGN_OR_RETURN(Tensor h1, Alloc(B * P, cfg.projector_hidden()));
-    ASSIGN_OR_RETURN(Tensor h2, Alloc(B * P, cfg.text.hidden_size));
-    ASSIGN_OR_RETURN(Tensor out, Alloc(B * P, cfg.text.hidden_size));
-    be->MatMul(fused, fc1.w, fc1.b, h1);
-    be->Gelu(h1);
-    be->MatMul(h1, fc2.w, fc2.b, h2);
-    be->Gelu(h2);
-    be->MatMul(h2, fc3.w, fc3.b, out);
+    ASSIGN_OR_RETURN(Tensor projected1, Alloc(rows, cfg.projector_hidden()));
+    ASSIGN_OR_RETURN(Tensor projected2, Alloc(rows, cfg.text.hidden_size));
+    ASSIGN_OR_RETURN(Tensor out, Alloc(rows, cfg.text.hidden_size));
+    be->MatMul(fused, fc1.w, fc1.b, projected1);
+    be->Gelu(projected1);
+    be->MatMul(projected1, fc2.w, fc2.b, projected2);
+    be->Gelu(projected2);
+    be->MatMul(projected2, fc3.w, fc3.b, out);
     Dump("projector.out", out);
     return out;
   }
@@ -321,321 +350,9 @@ struct OpenVlaModel::Impl {
   struct Row {
     int item;
     int32_t pos;
-    int stop;     // first layer this row is not computed
-    bool drop;    // at stop: drop (true) or reuse cached K/V (false)
+    int stop;   // first layer this row is not computed
+    bool drop;  // at stop: drop (true) or reuse cached K/V (false)
   };
-
-  // The plan an item's prefill reads: the in-step pruning's (updated as it runs) or `plan`.
-  static const ReusePlan* PlanOf(const PrefillItem& it) {
-    return it.pruning != nullptr ? it.pruning->plan : it.plan;
-  }
-
-  static absl::Status ValidatePlan(const ReusePlan* plan) {
-    if (plan != nullptr && !plan->empty()) {
-      if (plan->stop_layer.size() != kNumVisualTokens || plan->drop.size() != kNumVisualTokens) {
-        return absl::InvalidArgumentError("reuse plan must cover exactly 256 visual tokens");
-      }
-      for (int s : plan->stop_layer) {
-        if (s < 0) return absl::InvalidArgumentError("reuse plan has a negative layer");
-      }
-    }
-    return absl::OkStatus();
-  }
-
-  absl::Status ValidateItem(const PrefillItem& it) {
-    const auto& t = cfg.text;
-    if (it.kv == nullptr) return absl::InvalidArgumentError("prefill item without a KV cache");
-    if (it.text_ids.size() < 2 || it.text_ids[0] != t.bos_token_id) {
-      return absl::InvalidArgumentError("prompt ids must start with BOS and hold text after it");
-    }
-    for (int id : it.text_ids) {
-      if (id < 0 || id >= t.vocab_size) {
-        return absl::InvalidArgumentError(absl::StrCat("token id ", id, " outside the vocabulary"));
-      }
-    }
-    if (it.kv->capacity() <
-        PromptLength(static_cast<int>(it.text_ids.size())) + static_cast<int>(it.draft.size())) {
-      return absl::InvalidArgumentError("KV cache shorter than the prompt and its draft");
-    }
-    for (int id : it.draft) {
-      if (id < 0 || id >= t.vocab_size) {
-        return absl::InvalidArgumentError(absl::StrCat("draft token id ", id, " outside the vocabulary"));
-      }
-    }
-    if (it.kv->num_layers() != t.num_hidden_layers) {
-      return absl::InvalidArgumentError("KV cache has the wrong layer count");
-    }
-    if (it.visual.rows() != kNumVisualTokens || it.visual.cols() != t.hidden_size) {
-      return absl::InvalidArgumentError("visual embeddings must be [256, hidden]");
-    }
-    RETURN_IF_ERROR(ValidatePlan(PlanOf(it)));
-    if (it.pruning != nullptr) {
-      const InStepPruning& pr = *it.pruning;
-      if (pr.plan == nullptr || !pr.on_decision) {
-        return absl::InvalidArgumentError(
-            "in-step pruning needs a plan and an on_decision callback");
-      }
-      for (int l : pr.decision_layers) {
-        if (l < 0 || l >= t.num_hidden_layers) {
-          return absl::InvalidArgumentError(absl::StrCat(
-              "pruning decision at layer ", l, " outside the model's ", t.num_hidden_layers));
-        }
-      }
-      if (!pr.on_inputs) RETURN_IF_ERROR(ValidateDecisionRows(it, pr.decision_rows));
-    }
-    if (it.capture != nullptr) {
-      for (int l : it.capture->layers) {
-        if (l < 0 || l >= t.num_hidden_layers) {
-          return absl::InvalidArgumentError(absl::StrCat("attention capture of layer ", l,
-                                                         " outside the model's ", t.num_hidden_layers));
-        }
-      }
-    }
-    return absl::OkStatus();
-  }
-
-  static absl::Status ValidateDecisionRows(const PrefillItem& it, std::span<const int> rows) {
-    const int nt = static_cast<int>(it.text_ids.size()) - 1;
-    if (rows.empty()) return absl::InvalidArgumentError("in-step pruning without decision rows");
-    for (int r : rows) {
-      if (r < 0 || r >= nt) {
-        return absl::InvalidArgumentError(
-            absl::StrCat("pruning decision row ", r, " outside the ", nt, " text rows"));
-      }
-    }
-    return absl::OkStatus();
-  }
-
-  absl::Status Prefill(std::span<PrefillItem> items) {
-    const auto& t = cfg.text;
-    const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
-    const int L = t.num_hidden_layers;
-    for (const auto& it : items) RETURN_IF_ERROR(ValidateItem(it));
-
-    // Assemble [BOS | 256 visual | text | draft] of every item and the row table.
-    std::vector<Row> rows;
-    std::vector<int> prompt_len(items.size()), total_len(items.size());
-    for (size_t i = 0; i < items.size(); ++i) {
-      const int n = PromptLength(static_cast<int>(items[i].text_ids.size()));
-      prompt_len[i] = n;
-      total_len[i] = n + static_cast<int>(items[i].draft.size());
-      const ReusePlan* plan = PlanOf(items[i]);
-      const bool has_plan = plan != nullptr && !plan->empty();
-      for (int p = 0; p < total_len[i]; ++p) {
-        Row r{static_cast<int>(i), p, kNeverStops, false};
-        if (has_plan && p >= 1 && p <= kNumVisualTokens) {
-          r.stop = plan->stop_layer[p - 1];
-          r.drop = plan->drop[p - 1] != 0;
-        }
-        rows.push_back(r);
-      }
-    }
-    ASSIGN_OR_RETURN(Tensor x, Alloc(static_cast<int64_t>(rows.size()), d));
-    {
-      int64_t off = 0;
-      for (size_t i = 0; i < items.size(); ++i) {
-        const auto& ids = items[i].text_ids;
-        std::vector<int32_t> bos = {ids[0]};
-        std::vector<int32_t> text(ids.begin() + 1, ids.end());
-        be->EmbedRows(embed, bos, x.RowSlice(off, off + 1));
-        be->Copy(items[i].visual, x.RowSlice(off + 1, off + 1 + kNumVisualTokens));
-        if (!text.empty()) {
-          be->EmbedRows(embed, text, x.RowSlice(off + 1 + kNumVisualTokens, off + prompt_len[i]));
-        }
-        if (!items[i].draft.empty()) {
-          std::vector<int32_t> draft(items[i].draft.begin(), items[i].draft.end());
-          be->EmbedRows(embed, draft, x.RowSlice(off + prompt_len[i], off + total_len[i]));
-        }
-        off += total_len[i];
-      }
-    }
-    Dump("llm.inputs_embeds", x);
-    std::vector<StatsAccumulators> acc(items.size());
-    for (size_t i = 0; i < items.size(); ++i) {
-      PrefillItem& it = items[i];
-      it.tokens_per_layer.assign(L, 0);
-      it.stats = AttentionStats{};
-      if (it.capture != nullptr) {
-        const int nt = static_cast<int>(it.text_ids.size()) - 1;
-        it.stats.num_text = nt;
-        it.stats.layers = it.capture->layers;
-        if (it.capture->text_to_vision_mean) {
-          ASSIGN_OR_RETURN(acc[i].mean, Alloc(nt, kNumVisualTokens));
-        }
-        for (size_t j = 0; j < it.capture->layers.size(); ++j) {
-          ASSIGN_OR_RETURN(Tensor a, Alloc(nt, kNumVisualTokens));
-          acc[i].layers.push_back(a);
-        }
-        if (it.capture->layer_entropy) {
-          ASSIGN_OR_RETURN(acc[i].entropy, Alloc(L, nt));
-        }
-      }
-    }
-    {
-      // The input rows (host) for an item's on_inputs hook and its input_embeddings capture.
-      int64_t off = 0;
-      for (size_t i = 0; i < items.size(); ++i) {
-        InStepPruning* pr = items[i].pruning;
-        const bool hook = pr != nullptr && pr->on_inputs;
-        const bool keep = items[i].capture != nullptr && items[i].capture->input_embeddings;
-        if (hook || keep) {
-          const int nt = static_cast<int>(items[i].text_ids.size()) - 1;
-          std::vector<float> vis(static_cast<size_t>(kNumVisualTokens) * d),
-              text(static_cast<size_t>(nt) * d);
-          RETURN_IF_ERROR(be->Download(x.RowSlice(off + 1, off + 1 + kNumVisualTokens), vis));
-          RETURN_IF_ERROR(
-              be->Download(x.RowSlice(off + 1 + kNumVisualTokens, off + prompt_len[i]), text));
-          if (hook) {
-            ASSIGN_OR_RETURN(pr->decision_rows, pr->on_inputs(vis, text, nt, static_cast<int>(d)));
-            RETURN_IF_ERROR(ValidateDecisionRows(items[i], pr->decision_rows));
-          }
-          if (keep) {
-            items[i].stats.visual_embeds = std::move(vis);
-            items[i].stats.text_embeds = std::move(text);
-          }
-        }
-        off += total_len[i];
-      }
-    }
-    std::vector<std::vector<double>> attn_pairs(items.size(), std::vector<double>(L, 0.0));
-
-    AttentionShape as{t.num_attention_heads, t.num_key_value_heads, t.head_dim(),
-                      1.0f / std::sqrt(static_cast<float>(t.head_dim())), true};
-    for (int l = 0; l < L; ++l) {
-      // Drop rows that stop at this layer (gather the survivors).
-      std::vector<int32_t> keep;
-      for (size_t r = 0; r < rows.size(); ++r) {
-        if (rows[r].stop > l) keep.push_back(static_cast<int32_t>(r));
-      }
-      if (keep.size() != rows.size()) {
-        ASSIGN_OR_RETURN(Tensor nx, Alloc(static_cast<int64_t>(keep.size()), d));
-        be->GatherRows(x, keep, nx);
-        std::vector<Row> nrows;
-        for (int32_t r : keep) nrows.push_back(rows[r]);
-        rows = std::move(nrows);
-        x = nx;
-      }
-      const int64_t M = static_cast<int64_t>(rows.size());
-      std::vector<int32_t> pos(M);
-      for (int64_t r = 0; r < M; ++r) pos[r] = rows[r].pos;
-      for (const Row& r : rows) items[r.item].tokens_per_layer[l]++;
-
-      const LlamaLayer& ly = layers[l];
-      ASSIGN_OR_RETURN(Tensor h, Alloc(M, d));
-      ASSIGN_OR_RETURN(Tensor qkv, Alloc(M, d + 2 * kvd));
-      ASSIGN_OR_RETURN(Tensor attn, Alloc(M, d));
-      be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
-      be->MatMul(h, ly.wqkv, Tensor(), qkv);
-      const Tensor q = qkv.ColSlice(0, d), k = qkv.ColSlice(d, d + kvd),
-                   v = qkv.ColSlice(d + kvd, d + 2 * kvd);
-      be->Rope(qkv.ColSlice(0, d + kvd), pos, t.head_dim(), t.rope_theta);  // Q and K heads
-
-      // Per item: write fresh K/V at their positions, then attend over the whole prompt range.
-      int64_t begin = 0;
-      while (begin < M) {
-        const int i = rows[begin].item;
-        int64_t end = begin;
-        while (end < M && rows[end].item == i) ++end;
-        PrefillItem& it = items[i];
-        const int n = total_len[i];
-        std::span<const int32_t> ipos(pos.data() + begin, end - begin);
-        Tensor kc = it.kv->k(l).RowSlice(0, n), vc = it.kv->v(l).RowSlice(0, n);
-        be->ScatterRows(k.RowSlice(begin, end), ipos, kc);
-        be->ScatterRows(v.RowSlice(begin, end), ipos, vc);
-        const std::vector<uint8_t> visible = VisibleKeys(PlanOf(it), l, n);
-        be->Attention(q.RowSlice(begin, end), ipos, kc, vc, visible, as, attn.RowSlice(begin, end));
-        for (int64_t r = begin; r < end; ++r) {
-          double vis = 0;
-          for (int j = 0; j <= pos[r]; ++j) vis += visible.empty() || visible[j];
-          attn_pairs[i][l] += vis;
-        }
-        if (it.capture != nullptr) {  // over the prompt only: draft rows are no statistics
-          const int np = prompt_len[i];
-          const std::vector<uint8_t> vis_prompt =
-              visible.empty() ? visible : std::vector<uint8_t>(visible.begin(), visible.begin() + np);
-          RETURN_IF_ERROR(CaptureStats(it, l, q.RowSlice(begin, end), ipos, kc.RowSlice(0, np),
-                                       vis_prompt, as, np, acc[i]));
-        }
-        if (it.pruning != nullptr &&
-            std::count(it.pruning->decision_layers.begin(), it.pruning->decision_layers.end(), l)) {
-          const int np = prompt_len[i];  // the decision rows attend over the prompt only
-          const std::vector<uint8_t> vis_prompt =
-              visible.empty() ? visible
-                              : std::vector<uint8_t>(visible.begin(), visible.begin() + np);
-          RETURN_IF_ERROR(
-              Decide(it, l, q.RowSlice(begin, end), ipos, kc.RowSlice(0, np), vis_prompt, as, np));
-          // Re-read the plan: rows it now stops from l + 1 leave at the next layer's gather.
-          const ReusePlan* plan = it.pruning->plan;
-          if (!plan->empty()) {
-            for (int64_t r = begin; r < end; ++r) {
-              const int p = rows[r].pos;
-              if (p >= 1 && p <= kNumVisualTokens) {
-                rows[r].stop = plan->stop_layer[p - 1];
-                rows[r].drop = plan->drop[p - 1] != 0;
-              }
-            }
-          }
-        }
-        begin = end;
-      }
-      Dump(absl::StrCat("llm.l", l, ".attn_out"), attn);
-      be->MatMulAdd(attn, ly.wo, x);
-      be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
-      const int64_t m = t.intermediate_size;
-      ASSIGN_OR_RETURN(Tensor gu, Alloc(M, 2 * m));
-      ASSIGN_OR_RETURN(Tensor g, Alloc(M, m));
-      be->MatMul(h, ly.gate_up, Tensor(), gu);
-      be->SiluMul(gu.ColSlice(0, m), gu.ColSlice(m, 2 * m), g);
-      be->MatMulAdd(g, ly.down, x);
-      Dump(absl::StrCat("llm.l", l, ".out"), x);
-    }
-    for (size_t i = 0; i < items.size(); ++i) {
-      if (items[i].capture != nullptr) RETURN_IF_ERROR(FinishStats(acc[i], L, items[i].stats));
-    }
-
-    // Logits of every item's last prompt row and of its draft rows (text and draft rows are
-    // computed in every layer, so they are all still in `rows`, in position order).
-    std::vector<int32_t> out_rows;
-    std::vector<size_t> first_out(items.size());
-    for (size_t i = 0; i < items.size(); ++i) {
-      first_out[i] = out_rows.size();
-      for (size_t r = 0; r < rows.size(); ++r) {
-        if (rows[r].item == static_cast<int>(i) && rows[r].pos >= prompt_len[i] - 1) {
-          out_rows.push_back(static_cast<int32_t>(r));
-        }
-      }
-      VLA_CHECK(out_rows.size() - first_out[i] == items[i].draft.size() + 1);
-    }
-    ASSIGN_OR_RETURN(Tensor logits, Logits(x, out_rows));
-    ASSIGN_OR_RETURN(std::vector<int32_t> next, be->ArgmaxRows(logits, /*round_bf16=*/false));
-    std::vector<float> host(logits.numel());
-    RETURN_IF_ERROR(be->Download(logits, host));
-    for (size_t i = 0; i < items.size(); ++i) {
-      const size_t f = first_out[i];
-      items[i].next_token = next[f];
-      items[i].draft_next_tokens.assign(next.begin() + f + 1,
-                                        next.begin() + f + 1 + items[i].draft.size());
-      items[i].last_logits.assign(host.begin() + f * t.vocab_size, host.begin() + (f + 1) * t.vocab_size);
-      items[i].flops = PrefillFlops(t, items[i].tokens_per_layer, attn_pairs[i]);
-    }
-    return absl::OkStatus();
-  }
-
-  // The head-mean attention distribution [rows, n] of query rows `rows` of q (at positions
-  // `pos`) over keys [0, n) of kc, masked as the layer's attention is.
-  absl::StatusOr<Tensor> HeadMeanAttention(const Tensor& q, const std::vector<int32_t>& rows,
-                                           const std::vector<int32_t>& pos, const Tensor& kc,
-                                           const std::vector<uint8_t>& visible,
-                                           const AttentionShape& as, int n) {
-    const int64_t nr = static_cast<int64_t>(rows.size());
-    ASSIGN_OR_RETURN(Tensor qr, Alloc(nr, q.cols()));
-    be->GatherRows(q, rows, qr);
-    ASSIGN_OR_RETURN(Tensor probs, Alloc(nr * as.num_heads, n));
-    be->AttentionProbs(qr, pos, kc, visible, as, probs);
-    ASSIGN_OR_RETURN(Tensor mean, Alloc(nr, n));
-    be->HeadMean(probs, as.num_heads, mean);
-    return mean;
-  }
 
   // Device-side sums of one item's attention statistics over the layers of a prefill; read
   // back once, after the last layer (FinishStats), so capturing costs no per-layer sync.
@@ -645,66 +362,478 @@ struct OpenVlaModel::Impl {
     Tensor entropy;              // [L, |W|]: entropy of each text row's head-mean distribution
   };
 
-  // Text query rows of one item at layer l: head-mean probabilities over the prompt keys,
-  // folded into the accumulators.
-  absl::Status CaptureStats(PrefillItem& it, int l, const Tensor& q, std::span<const int32_t> ipos,
-                            const Tensor& kc, const std::vector<uint8_t>& visible,
-                            const AttentionShape& as, int n, StatsAccumulators& acc) {
-    const AttentionCapture& cap = *it.capture;
-    const auto slot = std::find(cap.layers.begin(), cap.layers.end(), l);
-    const bool want_layer = slot != cap.layers.end();
-    if (!cap.text_to_vision_mean && !want_layer && !cap.layer_entropy) return absl::OkStatus();
-    const int text_start = 1 + kNumVisualTokens;
-    std::vector<int32_t> trow_idx, tpos;
-    for (size_t r = 0; r < ipos.size(); ++r) {
-      if (ipos[r] >= text_start && ipos[r] < n) {  // text rows, not draft rows
-        trow_idx.push_back(static_cast<int32_t>(r));
-        tpos.push_back(ipos[r]);
+  // One prefill batch between its phases: every item's rows [BOS | 256 visual | text | draft],
+  // item after item, and what the layers accumulate.
+  struct PrefillBatch {
+    std::vector<Row> rows;                 // the rows still computed, in item and position order
+    std::vector<int> prompt_len;           // per item: PromptLength
+    std::vector<int> total_len;            // per item: the prompt and its draft
+    std::vector<int64_t> first_row;        // per item: its first row in the assembled input
+    Tensor hidden;                         // [rows, hidden]: the residual stream of `rows`
+    std::vector<StatsAccumulators> stats;  // per item (capture set)
+    std::vector<std::vector<double>> attn_pairs;  // [item][layer] (query, visible key) pairs
+  };
+
+  // One layer's projections of every row of the batch, and the attention's shape.
+  struct LayerProjections {
+    Tensor query, key, value;        // column views of the fused QKV projection
+    std::vector<int32_t> positions;  // per row
+    AttentionShape shape;
+  };
+
+  // The plan an item's prefill reads: the in-step pruning's (updated as it runs) or `plan`.
+  static const ReusePlan* PlanOf(const PrefillItem& item) {
+    return item.pruning != nullptr ? item.pruning->plan : item.plan;
+  }
+
+  static absl::Status ValidatePlan(const ReusePlan* plan) {
+    if (plan != nullptr && !plan->empty()) {
+      if (plan->stop_layer.size() != kNumVisualTokens || plan->drop.size() != kNumVisualTokens) {
+        return absl::InvalidArgumentError("reuse plan must cover exactly 256 visual tokens");
+      }
+      for (int stop : plan->stop_layer) {
+        if (stop < 0) return absl::InvalidArgumentError("reuse plan has a negative layer");
       }
     }
-    const int nt = static_cast<int>(trow_idx.size());
-    // Every text row is computed in every layer (plans touch visual tokens only).
-    VLA_CHECK(nt == it.stats.num_text);
-    if (nt == 0) return absl::OkStatus();
-    ASSIGN_OR_RETURN(Tensor mean, HeadMeanAttention(q, trow_idx, tpos, kc, visible, as, n));
-    const Tensor to_vision = mean.ColSlice(1, 1 + kNumVisualTokens);
-    if (cap.text_to_vision_mean) be->Add(acc.mean, to_vision);
-    if (want_layer) be->Copy(to_vision, acc.layers[slot - cap.layers.begin()]);
-    if (cap.layer_entropy) be->RowEntropy(mean, acc.entropy.RowSlice(l, l + 1));
     return absl::OkStatus();
   }
 
-  // In-step pruning after layer l: the head-mean attention of the item's decision rows over the
-  // visual keys, handed to on_decision, whose plan update is checked to touch layers > l only.
-  absl::Status Decide(PrefillItem& it, int l, const Tensor& q, std::span<const int32_t> ipos,
-                      const Tensor& kc, const std::vector<uint8_t>& visible,
-                      const AttentionShape& as, int n) {
-    InStepPruning& pr = *it.pruning;
-    const int text_start = 1 + kNumVisualTokens;
-    std::vector<int32_t> row_idx, rpos;
-    for (int w : pr.decision_rows) {
-      const auto found = std::find(ipos.begin(), ipos.end(), text_start + w);
-      VLA_CHECK(found != ipos.end());  // text rows are computed in every layer
-      row_idx.push_back(static_cast<int32_t>(found - ipos.begin()));
-      rpos.push_back(text_start + w);
+  absl::Status ValidateTokens(const PrefillItem& item) const {
+    const auto& text = cfg.text;
+    if (item.text_ids.size() < 2 || item.text_ids[0] != text.bos_token_id) {
+      return absl::InvalidArgumentError("prompt ids must start with BOS and hold text after it");
     }
-    const int nr = static_cast<int>(row_idx.size());
-    ASSIGN_OR_RETURN(Tensor mean, HeadMeanAttention(q, row_idx, rpos, kc, visible, as, n));
-    ASSIGN_OR_RETURN(Tensor to_vision, Alloc(nr, kNumVisualTokens));
+    for (int id : item.text_ids) {
+      if (id < 0 || id >= text.vocab_size) {
+        return absl::InvalidArgumentError(absl::StrCat("token id ", id, " outside the vocabulary"));
+      }
+    }
+    for (int id : item.draft) {
+      if (id < 0 || id >= text.vocab_size) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("draft token id ", id, " outside the vocabulary"));
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  absl::Status ValidateLayers(const PrefillItem& item) const {
+    const int num_layers = cfg.text.num_hidden_layers;
+    if (item.pruning != nullptr) {
+      const InStepPruning& pruning = *item.pruning;
+      if (pruning.plan == nullptr || !pruning.on_decision) {
+        return absl::InvalidArgumentError(
+            "in-step pruning needs a plan and an on_decision callback");
+      }
+      for (int layer : pruning.decision_layers) {
+        if (layer < 0 || layer >= num_layers) {
+          return absl::InvalidArgumentError(absl::StrCat("pruning decision at layer ", layer,
+                                                         " outside the model's ", num_layers));
+        }
+      }
+      if (!pruning.on_inputs) RETURN_IF_ERROR(ValidateDecisionRows(item, pruning.decision_rows));
+    }
+    if (item.capture != nullptr) {
+      for (int layer : item.capture->layers) {
+        if (layer < 0 || layer >= num_layers) {
+          return absl::InvalidArgumentError(absl::StrCat("attention capture of layer ", layer,
+                                                         " outside the model's ", num_layers));
+        }
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  absl::Status ValidateItem(const PrefillItem& item) const {
+    const auto& text = cfg.text;
+    if (item.kv == nullptr) return absl::InvalidArgumentError("prefill item without a KV cache");
+    RETURN_IF_ERROR(ValidateTokens(item));
+    if (item.kv->capacity() < PromptLength(static_cast<int>(item.text_ids.size())) +
+                                  static_cast<int>(item.draft.size())) {
+      return absl::InvalidArgumentError("KV cache shorter than the prompt and its draft");
+    }
+    if (item.kv->num_layers() != text.num_hidden_layers) {
+      return absl::InvalidArgumentError("KV cache has the wrong layer count");
+    }
+    if (item.visual.rows() != kNumVisualTokens || item.visual.cols() != text.hidden_size) {
+      return absl::InvalidArgumentError("visual embeddings must be [256, hidden]");
+    }
+    RETURN_IF_ERROR(ValidatePlan(PlanOf(item)));
+    return ValidateLayers(item);
+  }
+
+  static absl::Status ValidateDecisionRows(const PrefillItem& item, std::span<const int> rows) {
+    const int num_text = static_cast<int>(item.text_ids.size()) - 1;
+    if (rows.empty()) return absl::InvalidArgumentError("in-step pruning without decision rows");
+    for (int row : rows) {
+      if (row < 0 || row >= num_text) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("pruning decision row ", row, " outside the ", num_text, " text rows"));
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  // The prefill in phases: assemble the rows, embed them, run the input hooks, the layers, and
+  // the logits of each item's last prompt row and its draft rows.
+  absl::Status Prefill(std::span<PrefillItem> items) {
+    for (const PrefillItem& item : items) RETURN_IF_ERROR(ValidateItem(item));
+    PrefillBatch batch = AssembleRows(items);
+    RETURN_IF_ERROR(Embed(items, batch));
+    RETURN_IF_ERROR(PrepareOutputs(items, batch));
+    RETURN_IF_ERROR(RunInputHooks(items, batch));
+    const int num_layers = cfg.text.num_hidden_layers;
+    for (int layer = 0; layer < num_layers; ++layer) {
+      RETURN_IF_ERROR(PrefillLayer(layer, items, batch));
+    }
+    for (size_t i = 0; i < items.size(); ++i) {
+      if (items[i].capture != nullptr) {
+        RETURN_IF_ERROR(FinishStats(batch.stats[i], num_layers, items[i].stats));
+      }
+    }
+    return PrefillLogits(items, batch);
+  }
+
+  // The row table of [BOS | 256 visual | text | draft] of every item, with each visual row's
+  // stop layer and mode from the item's plan.
+  static PrefillBatch AssembleRows(std::span<const PrefillItem> items) {
+    PrefillBatch batch;
+    for (size_t i = 0; i < items.size(); ++i) {
+      const int prompt_len = PromptLength(static_cast<int>(items[i].text_ids.size()));
+      const int total_len = prompt_len + static_cast<int>(items[i].draft.size());
+      batch.prompt_len.push_back(prompt_len);
+      batch.total_len.push_back(total_len);
+      batch.first_row.push_back(static_cast<int64_t>(batch.rows.size()));
+      const ReusePlan* plan = PlanOf(items[i]);
+      const bool has_plan = plan != nullptr && !plan->empty();
+      for (int pos = 0; pos < total_len; ++pos) {
+        Row row{static_cast<int>(i), pos, kNeverStops, false};
+        if (has_plan && pos >= 1 && pos <= kNumVisualTokens) {
+          row.stop = plan->stop_layer[pos - 1];
+          row.drop = plan->drop[pos - 1] != 0;
+        }
+        batch.rows.push_back(row);
+      }
+    }
+    return batch;
+  }
+
+  // The input rows: BOS and text embeddings, the projector's visual rows, the draft's embeddings.
+  absl::Status Embed(std::span<const PrefillItem> items, PrefillBatch& batch) {
+    ASSIGN_OR_RETURN(batch.hidden,
+                     Alloc(static_cast<int64_t>(batch.rows.size()), cfg.text.hidden_size));
+    for (size_t i = 0; i < items.size(); ++i) {
+      const PrefillItem& item = items[i];
+      const int64_t first = batch.first_row[i];
+      const int64_t text_begin = first + 1 + kNumVisualTokens,
+                    prompt_end = first + batch.prompt_len[i];
+      std::vector<int32_t> bos = {item.text_ids[0]};
+      std::vector<int32_t> text(item.text_ids.begin() + 1, item.text_ids.end());
+      be->EmbedRows(embed, bos, batch.hidden.RowSlice(first, first + 1));
+      be->Copy(item.visual, batch.hidden.RowSlice(first + 1, text_begin));
+      if (!text.empty()) be->EmbedRows(embed, text, batch.hidden.RowSlice(text_begin, prompt_end));
+      if (!item.draft.empty()) {
+        std::vector<int32_t> draft(item.draft.begin(), item.draft.end());
+        be->EmbedRows(embed, draft, batch.hidden.RowSlice(prompt_end, first + batch.total_len[i]));
+      }
+    }
+    Dump("llm.inputs_embeds", batch.hidden);
+    return absl::OkStatus();
+  }
+
+  // Resets each item's outputs and allocates the accumulators of the statistics it captures.
+  absl::Status PrepareOutputs(std::span<PrefillItem> items, PrefillBatch& batch) {
+    const int num_layers = cfg.text.num_hidden_layers;
+    batch.stats.assign(items.size(), {});
+    batch.attn_pairs.assign(items.size(), std::vector<double>(num_layers, 0.0));
+    for (size_t i = 0; i < items.size(); ++i) {
+      PrefillItem& item = items[i];
+      item.tokens_per_layer.assign(num_layers, 0);
+      item.stats = AttentionStats{};
+      if (item.capture == nullptr) continue;
+      const int num_text = static_cast<int>(item.text_ids.size()) - 1;
+      StatsAccumulators& acc = batch.stats[i];
+      item.stats.num_text = num_text;
+      item.stats.layers = item.capture->layers;
+      if (item.capture->text_to_vision_mean) {
+        ASSIGN_OR_RETURN(acc.mean, Alloc(num_text, kNumVisualTokens));
+      }
+      for (size_t j = 0; j < item.capture->layers.size(); ++j) {
+        ASSIGN_OR_RETURN(Tensor layer_acc, Alloc(num_text, kNumVisualTokens));
+        acc.layers.push_back(layer_acc);
+      }
+      if (item.capture->layer_entropy) {
+        ASSIGN_OR_RETURN(acc.entropy, Alloc(num_layers, num_text));
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  // Before layer 0, for the items that want them: host copies of the visual [256 x hidden] and
+  // text [|W| x hidden] input rows, handed to the in-step pruning's on_inputs (its result
+  // replaces the decision rows) and kept in stats when capture->input_embeddings.
+  absl::Status RunInputHooks(std::span<PrefillItem> items, const PrefillBatch& batch) {
+    const int64_t hidden = cfg.text.hidden_size;
+    for (size_t i = 0; i < items.size(); ++i) {
+      PrefillItem& item = items[i];
+      InStepPruning* pruning = item.pruning;
+      const bool hook = pruning != nullptr && pruning->on_inputs;
+      const bool keep = item.capture != nullptr && item.capture->input_embeddings;
+      if (!hook && !keep) continue;
+      const int num_text = static_cast<int>(item.text_ids.size()) - 1;
+      const int64_t first = batch.first_row[i], text_begin = first + 1 + kNumVisualTokens;
+      std::vector<float> visual(static_cast<size_t>(kNumVisualTokens) * hidden),
+          text(static_cast<size_t>(num_text) * hidden);
+      RETURN_IF_ERROR(be->Download(batch.hidden.RowSlice(first + 1, text_begin), visual));
+      RETURN_IF_ERROR(
+          be->Download(batch.hidden.RowSlice(text_begin, first + batch.prompt_len[i]), text));
+      if (hook) {
+        ASSIGN_OR_RETURN(pruning->decision_rows,
+                         pruning->on_inputs(visual, text, num_text, static_cast<int>(hidden)));
+        RETURN_IF_ERROR(ValidateDecisionRows(item, pruning->decision_rows));
+      }
+      if (keep) {
+        item.stats.visual_embeds = std::move(visual);
+        item.stats.text_embeds = std::move(text);
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  // Leaves out the rows that stop at `layer` (gathers the survivors).
+  absl::Status DropStoppedRows(int layer, PrefillBatch& batch) {
+    std::vector<int32_t> keep;
+    for (size_t r = 0; r < batch.rows.size(); ++r) {
+      if (batch.rows[r].stop > layer) keep.push_back(static_cast<int32_t>(r));
+    }
+    if (keep.size() == batch.rows.size()) return absl::OkStatus();
+    ASSIGN_OR_RETURN(Tensor kept, Alloc(static_cast<int64_t>(keep.size()), cfg.text.hidden_size));
+    be->GatherRows(batch.hidden, keep, kept);
+    std::vector<Row> kept_rows;
+    for (int32_t r : keep) kept_rows.push_back(batch.rows[r]);
+    batch.rows = std::move(kept_rows);
+    batch.hidden = kept;
+    return absl::OkStatus();
+  }
+
+  // Decoder layer `layer` over the batch's rows: norm, fused QKV, RoPE, each item's attention
+  // over its cache (AttendItem), the output projection and the MLP, both residual.
+  absl::Status PrefillLayer(int layer, std::span<PrefillItem> items, PrefillBatch& batch) {
+    const auto& text = cfg.text;
+    const int64_t hidden = text.hidden_size;
+    const int64_t kv_width = static_cast<int64_t>(text.num_key_value_heads) * text.head_dim();
+    RETURN_IF_ERROR(DropStoppedRows(layer, batch));
+    const int64_t num_rows = static_cast<int64_t>(batch.rows.size());
+    LayerProjections proj;
+    proj.positions.resize(num_rows);
+    for (int64_t r = 0; r < num_rows; ++r) proj.positions[r] = batch.rows[r].pos;
+    for (const Row& row : batch.rows) items[row.item].tokens_per_layer[layer]++;
+
+    const LlamaLayer& weights = layers[layer];
+    ASSIGN_OR_RETURN(Tensor normed, Alloc(num_rows, hidden));
+    ASSIGN_OR_RETURN(Tensor qkv, Alloc(num_rows, hidden + 2 * kv_width));
+    ASSIGN_OR_RETURN(Tensor attn, Alloc(num_rows, hidden));
+    be->RmsNorm(batch.hidden, weights.in_norm, text.rms_norm_eps, normed);
+    be->MatMul(normed, weights.wqkv, Tensor(), qkv);
+    proj.query = qkv.ColSlice(0, hidden);
+    proj.key = qkv.ColSlice(hidden, hidden + kv_width);
+    proj.value = qkv.ColSlice(hidden + kv_width, hidden + 2 * kv_width);
+    be->Rope(qkv.ColSlice(0, hidden + kv_width), proj.positions, text.head_dim(),
+             text.rope_theta);  // Q and K heads
+    proj.shape = AttentionShape{text.num_attention_heads, text.num_key_value_heads, text.head_dim(),
+                                1.0f / std::sqrt(static_cast<float>(text.head_dim())), true};
+    for (int64_t begin = 0; begin < num_rows;) {
+      int64_t end = begin;
+      while (end < num_rows && batch.rows[end].item == batch.rows[begin].item) ++end;
+      RETURN_IF_ERROR(
+          AttendItem(layer, items[batch.rows[begin].item], batch, proj, begin, end, attn));
+      begin = end;
+    }
+    Dump(absl::StrCat("llm.l", layer, ".attn_out"), attn);
+    be->MatMulAdd(attn, weights.wo, batch.hidden);
+    be->RmsNorm(batch.hidden, weights.post_norm, text.rms_norm_eps, normed);
+    const int64_t mlp_width = text.intermediate_size;
+    ASSIGN_OR_RETURN(Tensor gate_up, Alloc(num_rows, 2 * mlp_width));
+    ASSIGN_OR_RETURN(Tensor gated, Alloc(num_rows, mlp_width));
+    be->MatMul(normed, weights.gate_up, Tensor(), gate_up);
+    be->SiluMul(gate_up.ColSlice(0, mlp_width), gate_up.ColSlice(mlp_width, 2 * mlp_width), gated);
+    be->MatMulAdd(gated, weights.down, batch.hidden);
+    Dump(absl::StrCat("llm.l", layer, ".out"), batch.hidden);
+    return absl::OkStatus();
+  }
+
+  // The rows [begin, end) of one item at `layer`: their fresh K/V into its cache at their
+  // positions, attention over its keys (the prompt and draft range, masked by its plan), then
+  // the statistics it captures and its in-step decision at this layer.
+  absl::Status AttendItem(int layer, PrefillItem& item, PrefillBatch& batch,
+                          const LayerProjections& proj, int64_t begin, int64_t end, Tensor& attn) {
+    const int index = batch.rows[begin].item;
+    const int num_keys = batch.total_len[index];
+    std::span<const int32_t> positions(proj.positions.data() + begin, end - begin);
+    Tensor k_cache = item.kv->k(layer).RowSlice(0, num_keys);
+    Tensor v_cache = item.kv->v(layer).RowSlice(0, num_keys);
+    be->ScatterRows(proj.key.RowSlice(begin, end), positions, k_cache);
+    be->ScatterRows(proj.value.RowSlice(begin, end), positions, v_cache);
+    const std::vector<uint8_t> visible = VisibleKeys(PlanOf(item), layer, num_keys);
+    const Tensor query = proj.query.RowSlice(begin, end);
+    be->Attention(query, positions, k_cache, v_cache, visible, proj.shape,
+                  attn.RowSlice(begin, end));
+    for (int32_t pos : positions) {
+      double pairs = 0;
+      for (int j = 0; j <= pos; ++j) pairs += visible.empty() || visible[j];
+      batch.attn_pairs[index][layer] += pairs;
+    }
+    const bool decide =
+        item.pruning != nullptr && std::count(item.pruning->decision_layers.begin(),
+                                              item.pruning->decision_layers.end(), layer);
+    if (item.capture == nullptr && !decide) return absl::OkStatus();
+    // Statistics and decisions read the prompt's keys only: draft rows are no statistics.
+    const int num_prompt = batch.prompt_len[index];
+    const std::vector<uint8_t> prompt_visible =
+        visible.empty() ? visible
+                        : std::vector<uint8_t>(visible.begin(), visible.begin() + num_prompt);
+    const Tensor prompt_keys = k_cache.RowSlice(0, num_prompt);
+    if (item.capture != nullptr) {
+      RETURN_IF_ERROR(CaptureStats(item, layer, query, positions, prompt_keys, prompt_visible,
+                                   proj.shape, num_prompt, batch.stats[index]));
+    }
+    if (!decide) return absl::OkStatus();
+    RETURN_IF_ERROR(
+        Decide(item, layer, query, positions, prompt_keys, prompt_visible, proj.shape, num_prompt));
+    // Re-read the plan: rows it now stops from layer + 1 leave at the next layer's gather.
+    const ReusePlan& plan = *item.pruning->plan;
+    if (plan.empty()) return absl::OkStatus();
+    for (int64_t r = begin; r < end; ++r) {
+      const int pos = batch.rows[r].pos;
+      if (pos >= 1 && pos <= kNumVisualTokens) {
+        batch.rows[r].stop = plan.stop_layer[pos - 1];
+        batch.rows[r].drop = plan.drop[pos - 1] != 0;
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  // Logits of every item's last prompt row and of its draft rows (text and draft rows are
+  // computed in every layer, so they are all still in `rows`, in position order): the next
+  // token after the prompt and after each draft token, the last prompt row's logits, the FLOPs.
+  absl::Status PrefillLogits(std::span<PrefillItem> items, const PrefillBatch& batch) {
+    const int vocab = cfg.text.vocab_size;
+    std::vector<int32_t> out_rows;
+    std::vector<size_t> first_out(items.size());
+    for (size_t i = 0; i < items.size(); ++i) {
+      first_out[i] = out_rows.size();
+      for (size_t r = 0; r < batch.rows.size(); ++r) {
+        if (batch.rows[r].item == static_cast<int>(i) &&
+            batch.rows[r].pos >= batch.prompt_len[i] - 1) {
+          out_rows.push_back(static_cast<int32_t>(r));
+        }
+      }
+      VLA_CHECK(out_rows.size() - first_out[i] == items[i].draft.size() + 1);
+    }
+    ASSIGN_OR_RETURN(Tensor logits, Logits(batch.hidden, out_rows));
+    ASSIGN_OR_RETURN(std::vector<int32_t> next, be->ArgmaxRows(logits, /*round_bf16=*/false));
+    std::vector<float> host(logits.numel());
+    RETURN_IF_ERROR(be->Download(logits, host));
+    for (size_t i = 0; i < items.size(); ++i) {
+      PrefillItem& item = items[i];
+      const size_t first = first_out[i];
+      item.next_token = next[first];
+      item.draft_next_tokens.assign(next.begin() + first + 1,
+                                    next.begin() + first + 1 + item.draft.size());
+      item.last_logits.assign(host.begin() + first * vocab, host.begin() + (first + 1) * vocab);
+      item.flops = PrefillFlops(cfg.text, item.tokens_per_layer, batch.attn_pairs[i]);
+    }
+    return absl::OkStatus();
+  }
+
+  // The head-mean attention distribution [rows, n] of query rows `rows` of q (at positions
+  // `pos`) over keys [0, n) of kc, masked as the layer's attention is.
+  absl::StatusOr<Tensor> HeadMeanAttention(const Tensor& query, const std::vector<int32_t>& rows,
+                                           const std::vector<int32_t>& positions,
+                                           const Tensor& keys, const std::vector<uint8_t>& visible,
+                                           const AttentionShape& shape, int num_keys) {
+    const int64_t num_rows = static_cast<int64_t>(rows.size());
+    ASSIGN_OR_RETURN(Tensor picked, Alloc(num_rows, query.cols()));
+    be->GatherRows(query, rows, picked);
+    ASSIGN_OR_RETURN(Tensor probs, Alloc(num_rows * shape.num_heads, num_keys));
+    be->AttentionProbs(picked, positions, keys, visible, shape, probs);
+    ASSIGN_OR_RETURN(Tensor mean, Alloc(num_rows, num_keys));
+    be->HeadMean(probs, shape.num_heads, mean);
+    return mean;
+  }
+
+  // Text query rows of one item at `layer`: head-mean probabilities over the prompt keys,
+  // folded into the accumulators.
+  absl::Status CaptureStats(PrefillItem& item, int layer, const Tensor& query,
+                            std::span<const int32_t> positions, const Tensor& keys,
+                            const std::vector<uint8_t>& visible, const AttentionShape& shape,
+                            int num_keys, StatsAccumulators& acc) {
+    const AttentionCapture& cap = *item.capture;
+    const auto slot = std::find(cap.layers.begin(), cap.layers.end(), layer);
+    const bool want_layer = slot != cap.layers.end();
+    if (!cap.text_to_vision_mean && !want_layer && !cap.layer_entropy) return absl::OkStatus();
+    const int text_start = 1 + kNumVisualTokens;
+    std::vector<int32_t> text_rows, text_positions;
+    for (size_t r = 0; r < positions.size(); ++r) {
+      if (positions[r] >= text_start && positions[r] < num_keys) {  // text rows, not draft rows
+        text_rows.push_back(static_cast<int32_t>(r));
+        text_positions.push_back(positions[r]);
+      }
+    }
+    const int num_text = static_cast<int>(text_rows.size());
+    // Every text row is computed in every layer (plans touch visual tokens only).
+    VLA_CHECK(num_text == item.stats.num_text);
+    if (num_text == 0) return absl::OkStatus();
+    ASSIGN_OR_RETURN(Tensor mean, HeadMeanAttention(query, text_rows, text_positions, keys, visible,
+                                                    shape, num_keys));
+    const Tensor to_vision = mean.ColSlice(1, 1 + kNumVisualTokens);
+    if (cap.text_to_vision_mean) be->Add(acc.mean, to_vision);
+    if (want_layer) be->Copy(to_vision, acc.layers[slot - cap.layers.begin()]);
+    if (cap.layer_entropy) be->RowEntropy(mean, acc.entropy.RowSlice(layer, layer + 1));
+    return absl::OkStatus();
+  }
+
+  // In-step pruning after `layer`: the head-mean attention of the item's decision rows over
+  // the visual keys, handed to on_decision, whose plan update is checked to touch later layers
+  // only.
+  absl::Status Decide(PrefillItem& item, int layer, const Tensor& query,
+                      std::span<const int32_t> positions, const Tensor& keys,
+                      const std::vector<uint8_t>& visible, const AttentionShape& shape,
+                      int num_keys) {
+    InStepPruning& pruning = *item.pruning;
+    const int text_start = 1 + kNumVisualTokens;
+    std::vector<int32_t> rows, row_positions;
+    for (int w : pruning.decision_rows) {
+      const auto found = std::find(positions.begin(), positions.end(), text_start + w);
+      VLA_CHECK(found != positions.end());  // text rows are computed in every layer
+      rows.push_back(static_cast<int32_t>(found - positions.begin()));
+      row_positions.push_back(text_start + w);
+    }
+    const int num_rows = static_cast<int>(rows.size());
+    ASSIGN_OR_RETURN(Tensor mean,
+                     HeadMeanAttention(query, rows, row_positions, keys, visible, shape, num_keys));
+    ASSIGN_OR_RETURN(Tensor to_vision, Alloc(num_rows, kNumVisualTokens));
     be->Copy(mean.ColSlice(1, 1 + kNumVisualTokens), to_vision);
-    std::vector<float> host(static_cast<size_t>(nr) * kNumVisualTokens);
+    std::vector<float> host(static_cast<size_t>(num_rows) * kNumVisualTokens);
     RETURN_IF_ERROR(be->Download(to_vision, host));
-    ReusePlan& plan = *pr.plan;
+    ReusePlan& plan = *pruning.plan;
     const ReusePlan before = plan;
-    RETURN_IF_ERROR(pr.on_decision(l, host, plan));
+    RETURN_IF_ERROR(pruning.on_decision(layer, host, plan));
     RETURN_IF_ERROR(ValidatePlan(&plan));
+    return CheckDecisionIsLater(layer, before, plan);
+  }
+
+  // A decision after `layer` may change tokens from layer + 1 on only, and never empty a plan.
+  static absl::Status CheckDecisionIsLater(int layer, const ReusePlan& before,
+                                           const ReusePlan& plan) {
     for (int j = 0; j < kNumVisualTokens && !plan.empty(); ++j) {
       const int old_stop = before.empty() ? kNeverStops : before.stop_layer[j];
       const bool old_drop = !before.empty() && before.drop[j];
       const bool changed = plan.stop_layer[j] != old_stop || (plan.drop[j] != 0) != old_drop;
-      if (changed && (plan.stop_layer[j] <= l || old_stop <= l)) {
-        return absl::InvalidArgumentError(absl::StrCat(
-            "in-step pruning at layer ", l, " changed visual token ", j, " at a layer <= ", l));
+      if (changed && (plan.stop_layer[j] <= layer || old_stop <= layer)) {
+        return absl::InvalidArgumentError(absl::StrCat("in-step pruning at layer ", layer,
+                                                       " changed visual token ", j,
+                                                       " at a layer <= ", layer));
       }
     }
     if (plan.empty() && !before.empty()) {
@@ -714,7 +843,7 @@ struct OpenVlaModel::Impl {
   }
 
   absl::Status FinishStats(const StatsAccumulators& acc, int num_layers, AttentionStats& stats) {
-    const int nt = stats.num_text;
+    const int num_text = stats.num_text;
     if (!acc.mean.empty()) {
       stats.text_to_vision_mean.resize(acc.mean.numel());
       RETURN_IF_ERROR(be->Download(acc.mean, stats.text_to_vision_mean));
@@ -726,13 +855,14 @@ struct OpenVlaModel::Impl {
       RETURN_IF_ERROR(be->Download(acc.layers[j], stats.layer_text_to_vision[j]));
     }
     if (!acc.entropy.empty()) {
-      std::vector<float> e(acc.entropy.numel());
-      RETURN_IF_ERROR(be->Download(acc.entropy, e));
+      std::vector<float> entropy(acc.entropy.numel());
+      RETURN_IF_ERROR(be->Download(acc.entropy, entropy));
       stats.layer_entropy.assign(num_layers, 0.f);
-      for (int l = 0; l < num_layers; ++l) {
+      for (int layer = 0; layer < num_layers; ++layer) {
         double sum = 0;
-        for (int w = 0; w < nt; ++w) sum += e[static_cast<size_t>(l) * nt + w];
-        stats.layer_entropy[l] = nt > 0 ? static_cast<float>(sum / nt) : 0.f;
+        for (int w = 0; w < num_text; ++w)
+          sum += entropy[static_cast<size_t>(layer) * num_text + w];
+        stats.layer_entropy[layer] = num_text > 0 ? static_cast<float>(sum / num_text) : 0.f;
       }
     }
     return absl::OkStatus();
@@ -914,38 +1044,49 @@ absl::StatusOr<std::unique_ptr<OpenVlaModel>> OpenVlaModel::Load(
   auto impl = std::make_unique<Impl>();
   impl->cfg = cfg;
   impl->be = backend;
-  WeightLoader wl(ckpt, backend, cfg, seed);
-  ASSIGN_OR_RETURN(impl->dino, LoadTower(wl, "vision_backbone.featurizer.", cfg.dino, "dino"));
-  ASSIGN_OR_RETURN(impl->siglip, LoadTower(wl, "vision_backbone.fused_featurizer.", cfg.siglip, "siglip"));
-  const auto& t = cfg.text;
-  const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
-  ASSIGN_OR_RETURN(impl->fc1, wl.GetLinear("projector.fc1", cfg.projector_hidden(), cfg.fused_dim(), true));
-  ASSIGN_OR_RETURN(impl->fc2, wl.GetLinear("projector.fc2", d, cfg.projector_hidden(), true));
-  ASSIGN_OR_RETURN(impl->fc3, wl.GetLinear("projector.fc3", d, d, true));
-  ASSIGN_OR_RETURN(impl->embed, wl.Get("language_model.model.embed_tokens.weight", t.vocab_size, d));
-  for (int l = 0; l < t.num_hidden_layers; ++l) {
-    const std::string p = absl::StrCat("language_model.model.layers.", l, ".");
-    LlamaLayer ly;
-    ASSIGN_OR_RETURN(ly.in_norm, wl.Get(p + "input_layernorm.weight", 1, d));
-    ASSIGN_OR_RETURN(ly.post_norm, wl.Get(p + "post_attention_layernorm.weight", 1, d));
-    ASSIGN_OR_RETURN(ly.wqkv, wl.GetStacked({{p + "self_attn.q_proj.weight", d},
-                                             {p + "self_attn.k_proj.weight", kvd},
-                                             {p + "self_attn.v_proj.weight", kvd}},
-                                            d));
-    ASSIGN_OR_RETURN(ly.wo, wl.Get(p + "self_attn.o_proj.weight", d, d));
-    ASSIGN_OR_RETURN(ly.gate_up, wl.GetStacked({{p + "mlp.gate_proj.weight", t.intermediate_size},
-                                                {p + "mlp.up_proj.weight", t.intermediate_size}},
-                                               d));
-    ASSIGN_OR_RETURN(ly.down, wl.Get(p + "mlp.down_proj.weight", d, t.intermediate_size));
-    impl->layers.push_back(std::move(ly));
+  WeightLoader loader(ckpt, backend, cfg, seed);
+  ASSIGN_OR_RETURN(impl->dino, LoadTower(loader, "vision_backbone.featurizer.", cfg.dino, "dino"));
+  ASSIGN_OR_RETURN(impl->siglip,
+                   LoadTower(loader, "vision_backbone.fused_featurizer.", cfg.siglip, "siglip"));
+  const auto& text = cfg.text;
+  const int64_t hidden = text.hidden_size;
+  const int64_t kv_width = static_cast<int64_t>(text.num_key_value_heads) * text.head_dim();
+  ASSIGN_OR_RETURN(
+      impl->fc1, loader.GetLinear("projector.fc1", cfg.projector_hidden(), cfg.fused_dim(), true));
+  ASSIGN_OR_RETURN(impl->fc2,
+                   loader.GetLinear("projector.fc2", hidden, cfg.projector_hidden(), true));
+  ASSIGN_OR_RETURN(impl->fc3, loader.GetLinear("projector.fc3", hidden, hidden, true));
+  ASSIGN_OR_RETURN(impl->embed,
+                   loader.Get("language_model.model.embed_tokens.weight", text.vocab_size, hidden));
+  for (int layer = 0; layer < text.num_hidden_layers; ++layer) {
+    const std::string prefix = absl::StrCat("language_model.model.layers.", layer, ".");
+    auto name = [&](const char* suffix) { return prefix + suffix; };
+    LlamaLayer weights;
+    ASSIGN_OR_RETURN(weights.in_norm, loader.Get(name("input_layernorm.weight"), 1, hidden));
+    ASSIGN_OR_RETURN(weights.post_norm,
+                     loader.Get(name("post_attention_layernorm.weight"), 1, hidden));
+    ASSIGN_OR_RETURN(weights.wqkv, loader.GetStacked({{name("self_attn.q_proj.weight"), hidden},
+                                                      {name("self_attn.k_proj.weight"), kv_width},
+                                                      {name("self_attn.v_proj.weight"), kv_width}},
+                                                     hidden));
+    ASSIGN_OR_RETURN(weights.wo, loader.Get(name("self_attn.o_proj.weight"), hidden, hidden));
+    ASSIGN_OR_RETURN(weights.gate_up,
+                     loader.GetStacked({{name("mlp.gate_proj.weight"), text.intermediate_size},
+                                        {name("mlp.up_proj.weight"), text.intermediate_size}},
+                                       hidden));
+    ASSIGN_OR_RETURN(weights.down,
+                     loader.Get(name("mlp.down_proj.weight"), hidden, text.intermediate_size));
+    impl->layers.push_back(std::move(weights));
   }
-  ASSIGN_OR_RETURN(impl->final_norm, wl.Get("language_model.model.norm.weight", 1, d));
-  ASSIGN_OR_RETURN(impl->lm_head, wl.Get("language_model.lm_head.weight", t.vocab_size, d));
+  ASSIGN_OR_RETURN(impl->final_norm, loader.Get("language_model.model.norm.weight", 1, hidden));
+  ASSIGN_OR_RETURN(impl->lm_head,
+                   loader.Get("language_model.lm_head.weight", text.vocab_size, hidden));
   return std::unique_ptr<OpenVlaModel>(new OpenVlaModel(std::move(impl)));
 }
 
-absl::StatusOr<Tensor> OpenVlaModel::EncodeImages(std::span<const std::vector<float>* const> px) {
-  return impl_->EncodeImages(px);
+absl::StatusOr<Tensor> OpenVlaModel::EncodeImages(
+    std::span<const std::vector<float>* const> pixel_values) {
+  return impl_->EncodeImages(pixel_values);
 }
 absl::Status OpenVlaModel::Prefill(std::span<PrefillItem> items) { return impl_->Prefill(items); }
 absl::Status OpenVlaModel::Decode(std::span<DecodeItem> items) { return impl_->Decode(items); }

@@ -120,12 +120,78 @@ double Pipeline::FullPrefillFlops(int n) const {
   return PrefillFlops(model_->config().text, rows, pairs);
 }
 
+namespace {
+
+// The prefill items of a batch: each session's cache, visual rows, prompt, plan, capture and
+// pruning hook; verifying in the prefill, its previous tokens (the last one predicts nothing)
+// as the draft.
+std::vector<PrefillItem> PrefillItems(std::span<const StepInput> inputs, const Tensor& visual) {
+  constexpr int kDraftInPrefill = kActionTokens - 1;
+  std::vector<PrefillItem> items(inputs.size());
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    const Session& session = *inputs[i].session;
+    PrefillItem& item = items[i];
+    item.kv = session.kv.get();
+    item.visual = visual.RowSlice(i * kNumVisualTokens, (i + 1) * kNumVisualTokens);
+    item.text_ids = session.prompt_ids;
+    item.plan = inputs[i].plan;
+    item.capture = inputs[i].capture;
+    item.pruning = inputs[i].pruning;
+    if (session.decode_mode == DecodeMode::kVerifyInPrefill &&
+        static_cast<int>(session.previous_tokens.size()) == kActionTokens) {
+      item.draft = std::span<const int>(session.previous_tokens.data(), kDraftInPrefill);
+    }
+  }
+  return items;
+}
+
+// The decode passes after the prefill: each item's tokens so far (the prefill's next token,
+// and the draft tokens the prefill accepted) and how the rest are decoded.
+struct DecodeBatch {
+  std::vector<DecodeItem> items;
+  std::vector<DraftOptions> options;
+  std::vector<std::vector<int>> drafts, tokens;
+  std::vector<int> prefill_accepted;
+};
+
+DecodeBatch DecodeItems(std::span<const StepInput> inputs, std::span<const PrefillItem> pre) {
+  const size_t batch = inputs.size();
+  DecodeBatch dec;
+  dec.items.resize(batch);
+  dec.options.resize(batch);
+  dec.drafts.resize(batch);
+  dec.tokens.resize(batch);
+  dec.prefill_accepted.assign(batch, 0);
+  for (size_t i = 0; i < batch; ++i) {
+    const Session& session = *inputs[i].session;
+    dec.items[i].kv = pre[i].kv;
+    dec.items[i].plan = inputs[i].pruning != nullptr ? inputs[i].pruning->plan : inputs[i].plan;
+    dec.items[i].position = session.prompt_length;
+    DraftOptions& options = dec.options[i];
+    options.speculate = session.decode_mode != DecodeMode::kGreedy;
+    options.relaxed_bins = session.decode_mode == DecodeMode::kRelaxed ? session.relaxed_bins : -1;
+    if (options.speculate && static_cast<int>(session.previous_tokens.size()) == kActionTokens) {
+      dec.drafts[i] = session.previous_tokens;
+    }
+    if (!pre[i].draft.empty()) {
+      std::vector<int> fed = {session.prompt_ids.back()}, pred = {pre[i].next_token};
+      fed.insert(fed.end(), pre[i].draft.begin(), pre[i].draft.end());
+      pred.insert(pred.end(), pre[i].draft_next_tokens.begin(), pre[i].draft_next_tokens.end());
+      dec.prefill_accepted[i] = AcceptDraft(fed, pred, kActionTokens, -1, &dec.tokens[i]);
+    } else {
+      dec.tokens[i] = {pre[i].next_token};
+    }
+  }
+  return dec;
+}
+
+}  // namespace
+
 absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepResult> results,
                             bool keep_logits) {
   if (inputs.size() != results.size() || inputs.empty()) {
     return absl::InvalidArgumentError("Step needs one result per input");
   }
-  const auto& cfg = model_->config();
   StepTimings tm;
   auto t0 = std::chrono::steady_clock::now();
   std::vector<std::vector<float>> pixels(inputs.size());
@@ -145,61 +211,25 @@ absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepRes
   tm.vision_ms = MsSince(t0);
 
   t0 = std::chrono::steady_clock::now();
-  std::vector<PrefillItem> pre(inputs.size());
-  constexpr int kDraftInPrefill = kActionTokens - 1;  // the draft's last token predicts nothing
-  for (size_t i = 0; i < inputs.size(); ++i) {
-    const Session& s = *inputs[i].session;
-    pre[i].kv = s.kv.get();
-    pre[i].visual = visual.RowSlice(i * kNumVisualTokens, (i + 1) * kNumVisualTokens);
-    pre[i].text_ids = s.prompt_ids;
-    pre[i].plan = inputs[i].plan;
-    pre[i].capture = inputs[i].capture;
-    pre[i].pruning = inputs[i].pruning;
-    if (s.decode_mode == DecodeMode::kVerifyInPrefill &&
-        static_cast<int>(s.previous_tokens.size()) == kActionTokens) {
-      pre[i].draft = std::span<const int>(s.previous_tokens.data(), kDraftInPrefill);
-    }
-  }
+  std::vector<PrefillItem> pre = PrefillItems(inputs, visual);
   RETURN_IF_ERROR(model_->Prefill(pre));
   RETURN_IF_ERROR(backend_->Synchronize());
   tm.prefill_ms = MsSince(t0);
 
   t0 = std::chrono::steady_clock::now();
-  const size_t B = inputs.size();
-  std::vector<DecodeItem> dec(B);
-  std::vector<DraftOptions> options(B);
-  std::vector<std::vector<int>> drafts(B), tokens(B);
-  std::vector<int> prefill_accepted(B, 0);
-  for (size_t i = 0; i < B; ++i) {
-    const Session& s = *inputs[i].session;
-    dec[i].kv = pre[i].kv;
-    dec[i].plan = inputs[i].pruning != nullptr ? inputs[i].pruning->plan : inputs[i].plan;
-    dec[i].position = s.prompt_length;
-    options[i].speculate = s.decode_mode != DecodeMode::kGreedy;
-    options[i].relaxed_bins = s.decode_mode == DecodeMode::kRelaxed ? s.relaxed_bins : -1;
-    if (options[i].speculate && static_cast<int>(s.previous_tokens.size()) == kActionTokens) {
-      drafts[i] = s.previous_tokens;
-    }
-    if (!pre[i].draft.empty()) {
-      std::vector<int> fed = {s.prompt_ids.back()}, pred = {pre[i].next_token};
-      fed.insert(fed.end(), pre[i].draft.begin(), pre[i].draft.end());
-      pred.insert(pred.end(), pre[i].draft_next_tokens.begin(), pre[i].draft_next_tokens.end());
-      prefill_accepted[i] = AcceptDraft(fed, pred, kActionTokens, -1, &tokens[i]);
-    } else {
-      tokens[i] = {pre[i].next_token};
-    }
-  }
+  DecodeBatch dec = DecodeItems(inputs, pre);
   std::vector<int> passes, accepted;
-  RETURN_IF_ERROR(
-      model_->VerifyDecode(dec, kActionTokens, options, &drafts, &tokens, &passes, &accepted));
+  RETURN_IF_ERROR(model_->VerifyDecode(dec.items, kActionTokens, dec.options, &dec.drafts,
+                                       &dec.tokens, &passes, &accepted));
   RETURN_IF_ERROR(backend_->Synchronize());
   tm.decode_ms = MsSince(t0);
 
   for (size_t i = 0; i < inputs.size(); ++i) {
     StepResult& r = results[i];
+    const std::vector<int>& tokens = dec.tokens[i];
     ASSIGN_OR_RETURN(DecodedAction act,
-                     DecodeActionTokens(tokens[i], cfg, inputs[i].session->unnorm_key));
-    std::copy(tokens[i].begin(), tokens[i].end(), r.tokens.begin());
+                     DecodeActionTokens(tokens, model_->config(), inputs[i].session->unnorm_key));
+    std::copy(tokens.begin(), tokens.end(), r.tokens.begin());
     std::copy(act.normalized.begin(), act.normalized.end(), r.action_normalized.begin());
     std::copy(act.action.begin(), act.action.end(), r.action.begin());
     if (keep_logits) r.prefill_logits = std::move(pre[i].last_logits);
@@ -208,8 +238,8 @@ absl::Status Pipeline::Step(std::span<const StepInput> inputs, std::span<StepRes
     r.prefill_flops = pre[i].flops;
     r.full_prefill_flops = FullPrefillFlops(inputs[i].session->prompt_length);
     r.decode_passes = passes[i];
-    r.draft_accepted = accepted[i] + prefill_accepted[i];
-    inputs[i].session->previous_tokens = tokens[i];
+    r.draft_accepted = accepted[i] + dec.prefill_accepted[i];
+    inputs[i].session->previous_tokens = tokens;
     r.timings = tm;
   }
   return absl::OkStatus();
