@@ -11,6 +11,7 @@
 
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
+#include "engine/openvla/reuse_plan.h"
 
 namespace vla::server {
 namespace {
@@ -171,7 +172,7 @@ void Metrics::ObserveStep(const std::string& policy, int reused, int recomputed,
   reuse_ratio_
       ->Add({{"policy", policy}},
             Histogram::BucketBoundaries{0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0})
-      .Observe(reused / 256.0);
+      .Observe(reused / static_cast<double>(openvla::kNumVisualTokens));
   reused_total_->Add({{"policy", policy}}).Increment(reused);
   recomputed_total_->Add({{"policy", policy}}).Increment(recomputed);
   prefill_flops_total_->Add({{"policy", policy}}).Increment(prefill_flops);

@@ -99,7 +99,7 @@ absl::StatusOr<openvla::DecodeMode> FromProto(pb::DecodeMode mode) {
 }  // namespace
 
 absl::Status CheckUtf8(const google::protobuf::Message& request) {
-  const std::string field = pb::FindInvalidUtf8(request);
+  const std::string field = pb::InvalidUtf8FieldPath(request);
   if (field.empty()) return absl::OkStatus();
   return absl::InvalidArgumentError(
       absl::StrCat(field, ": not valid UTF-8 (every string field must be UTF-8)"));

@@ -87,7 +87,7 @@ class CudaBackend final : public Backend {
   std::string name() const override { return name_; }
 
   absl::StatusOr<int64_t> AvailableMemoryBytes() override {
-    Enter();
+    MakeDeviceCurrent();
     size_t free = 0, total = 0;
     RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMemGetInfo(&free, &total)));
     return static_cast<int64_t>(free);
@@ -97,7 +97,7 @@ class CudaBackend final : public Backend {
   absl::StatusOr<Tensor> Alloc(int64_t rows, int64_t cols) override {
     if (rows < 0 || cols < 0) return absl::InvalidArgumentError("negative tensor size");
     RETURN_IF_ERROR(deferred_);
-    Enter();
+    MakeDeviceCurrent();
     const size_t bytes = static_cast<size_t>(std::max<int64_t>(rows * cols, 1)) * 2;
     void* p = nullptr;
     if (InScope()) {
@@ -163,7 +163,7 @@ class CudaBackend final : public Backend {
     }
     RETURN_IF_ERROR(RefuseInScope("Upload"));
     RETURN_IF_ERROR(deferred_);
-    Enter();
+    MakeDeviceCurrent();
     const size_t bytes = host.size() * 2;
     if (bytes == 0) return absl::OkStatus();
     uint16_t* staged = nullptr;
@@ -190,7 +190,7 @@ class CudaBackend final : public Backend {
     }
     RETURN_IF_ERROR(RefuseInScope("Download"));
     RETURN_IF_ERROR(deferred_);
-    Enter();
+    MakeDeviceCurrent();
     if (host.empty()) return absl::OkStatus();
     std::vector<uint16_t> h(host.size());
     RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMemcpy2DAsync(h.data(), src.cols() * 2, src.data(),
@@ -204,7 +204,7 @@ class CudaBackend final : public Backend {
 
   absl::Status Synchronize() override {
     RETURN_IF_ERROR(RefuseInScope("Synchronize"));
-    Enter();
+    MakeDeviceCurrent();
     if (deferred_.ok()) deferred_ = VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream));
     return deferred_;
   }
@@ -221,52 +221,54 @@ class CudaBackend final : public Backend {
   void LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps,
                  const Tensor& y) override {
     VLA_CHECK(x.rows() == y.rows() && x.cols() == y.cols() && w.numel() == x.cols());
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cuda::LayerNorm(x.data(), x.stride(), w.data(), b.empty() ? nullptr : b.data(), eps,
-                         y.data(), y.stride(), x.rows(), x.cols(), ctx_->stream),
-         "LayerNorm");
+    KeepFirstError(cuda::LayerNorm(x.data(), x.stride(), w.data(), b.empty() ? nullptr : b.data(),
+                                   eps, y.data(), y.stride(), x.rows(), x.cols(), ctx_->stream),
+                   "LayerNorm");
   }
 
   void RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& y) override {
     VLA_CHECK(x.rows() == y.rows() && x.cols() == y.cols() && w.numel() == x.cols());
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cuda::RmsNorm(x.data(), x.stride(), w.data(), eps, y.data(), y.stride(), x.rows(),
-                       x.cols(), ctx_->stream),
-         "RmsNorm");
+    KeepFirstError(cuda::RmsNorm(x.data(), x.stride(), w.data(), eps, y.data(), y.stride(),
+                                 x.rows(), x.cols(), ctx_->stream),
+                   "RmsNorm");
   }
 
   void Gelu(const Tensor& x) override {
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cuda::Gelu(x.data(), x.stride(), x.rows(), x.cols(), ctx_->stream), "Gelu");
+    KeepFirstError(cuda::Gelu(x.data(), x.stride(), x.rows(), x.cols(), ctx_->stream), "Gelu");
   }
 
   void SiluMul(const Tensor& gate, const Tensor& up, const Tensor& out) override {
     VLA_CHECK(gate.rows() == up.rows() && gate.cols() == up.cols() && out.rows() == gate.rows() &&
               out.cols() == gate.cols());
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cuda::SiluMul(gate.data(), gate.stride(), up.data(), up.stride(), out.data(),
-                       out.stride(), gate.rows(), gate.cols(), ctx_->stream),
-         "SiluMul");
+    KeepFirstError(cuda::SiluMul(gate.data(), gate.stride(), up.data(), up.stride(), out.data(),
+                                 out.stride(), gate.rows(), gate.cols(), ctx_->stream),
+                   "SiluMul");
   }
 
   void Add(const Tensor& x, const Tensor& y) override {
     VLA_CHECK(x.cols() == y.cols() && (y.rows() == x.rows() || y.rows() == 1));
-    Enter();
+    MakeDeviceCurrent();
     const int64_t sy = (y.rows() == 1 && x.rows() != 1) ? 0 : y.stride();
     if (!Launching()) return;
-    Note(cuda::Add(x.data(), x.stride(), y.data(), sy, x.rows(), x.cols(), ctx_->stream), "Add");
+    KeepFirstError(cuda::Add(x.data(), x.stride(), y.data(), sy, x.rows(), x.cols(), ctx_->stream),
+                   "Add");
   }
 
   void MulColumns(const Tensor& x, const Tensor& scale) override {
     VLA_CHECK(scale.numel() == x.cols());
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cuda::MulColumns(x.data(), x.stride(), scale.data(), x.rows(), x.cols(), ctx_->stream),
-         "MulColumns");
+    KeepFirstError(
+        cuda::MulColumns(x.data(), x.stride(), scale.data(), x.rows(), x.cols(), ctx_->stream),
+        "MulColumns");
   }
 
   void EmbedRows(const Tensor& table, std::span<const int32_t> ids, const Tensor& out) override {
@@ -276,46 +278,48 @@ class CudaBackend final : public Backend {
   void GatherRows(const Tensor& src, std::span<const int32_t> idx, const Tensor& out) override {
     VLA_CHECK(static_cast<int64_t>(idx.size()) == out.rows() && out.cols() == src.cols());
     for (int32_t i : idx) VLA_CHECK(i >= 0 && i < src.rows());
-    Enter();
+    MakeDeviceCurrent();
     const int32_t* d = StageIndices(idx);
     if (d == nullptr && !idx.empty()) return;
     if (!Launching()) return;
-    Note(cuda::GatherRows(src.data(), src.stride(), d, out.data(), out.stride(),
-                          static_cast<int64_t>(idx.size()), src.cols(), ctx_->stream),
-         "GatherRows");
+    KeepFirstError(cuda::GatherRows(src.data(), src.stride(), d, out.data(), out.stride(),
+                                    static_cast<int64_t>(idx.size()), src.cols(), ctx_->stream),
+                   "GatherRows");
   }
 
   void ScatterRows(const Tensor& src, std::span<const int32_t> idx, const Tensor& dst) override {
     VLA_CHECK(static_cast<int64_t>(idx.size()) == src.rows() && dst.cols() == src.cols());
     for (int32_t i : idx) VLA_CHECK(i >= 0 && i < dst.rows());
-    Enter();
+    MakeDeviceCurrent();
     const int32_t* d = StageIndices(idx);
     if (d == nullptr && !idx.empty()) return;
     if (!Launching()) return;
-    Note(cuda::ScatterRows(src.data(), src.stride(), d, dst.data(), dst.stride(),
-                           static_cast<int64_t>(idx.size()), src.cols(), ctx_->stream),
-         "ScatterRows");
+    KeepFirstError(cuda::ScatterRows(src.data(), src.stride(), d, dst.data(), dst.stride(),
+                                     static_cast<int64_t>(idx.size()), src.cols(), ctx_->stream),
+                   "ScatterRows");
   }
 
   void Copy(const Tensor& src, const Tensor& dst) override {
     VLA_CHECK(src.rows() == dst.rows() && src.cols() == dst.cols());
     if (src.numel() == 0) return;
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cudaMemcpy2DAsync(dst.data(), dst.stride() * 2, src.data(), src.stride() * 2,
-                           src.cols() * 2, src.rows(), cudaMemcpyDeviceToDevice, ctx_->stream),
-         "Copy");
+    KeepFirstError(
+        cudaMemcpy2DAsync(dst.data(), dst.stride() * 2, src.data(), src.stride() * 2,
+                          src.cols() * 2, src.rows(), cudaMemcpyDeviceToDevice, ctx_->stream),
+        "Copy");
   }
 
   void Rope(const Tensor& x, std::span<const int32_t> positions, int head_dim,
             float theta) override {
     VLA_CHECK(static_cast<int64_t>(positions.size()) == x.rows() && x.cols() % head_dim == 0);
-    Enter();
+    MakeDeviceCurrent();
     const int32_t* d = StageIndices(positions);
     if (d == nullptr && !positions.empty()) return;
     if (!Launching()) return;
-    Note(cuda::Rope(x.data(), x.stride(), d, x.rows(), x.cols(), head_dim, theta, ctx_->stream),
-         "Rope");
+    KeepFirstError(
+        cuda::Rope(x.data(), x.stride(), d, x.rows(), x.cols(), head_dim, theta, ctx_->stream),
+        "Rope");
   }
 
   void Attention(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
@@ -326,17 +330,18 @@ class CudaBackend final : public Backend {
               out.cols() == q.cols() && static_cast<int64_t>(q_pos.size()) == q.rows());
     VLA_CHECK(key_visible.empty() || static_cast<int64_t>(key_visible.size()) == k.rows());
     VLA_CHECK(s.head_dim <= cuda::kMaxHeadDim);
-    Enter();
+    MakeDeviceCurrent();
     cuda::AttentionArgs a;
     if (!FillAttentionArgs(q, q_pos, k, key_visible, s, &a)) return;
     a.v = v.data();
     a.sv = v.stride();
     if (!Launching()) return;
     if (options_.tiled_attention && cuda::AttentionTiledSupports(a, out.data(), out.stride())) {
-      Note(cuda::AttentionTiled(a, out.data(), out.stride(), ctx_->stream), "Attention (tiled)");
+      KeepFirstError(cuda::AttentionTiled(a, out.data(), out.stride(), ctx_->stream),
+                     "Attention (tiled)");
       return;
     }
-    Note(cuda::Attention(a, out.data(), out.stride(), ctx_->stream), "Attention");
+    KeepFirstError(cuda::Attention(a, out.data(), out.stride(), ctx_->stream), "Attention");
   }
 
   void DecodeAttention(const Tensor& q, const Tensor& k_new, const Tensor& v_new,
@@ -348,7 +353,7 @@ class CudaBackend final : public Backend {
               v_new.cols() == k_new.cols() && out.cols() == q.cols());
     VLA_CHECK(s.head_dim <= cuda::kMaxHeadDim);
     if (B == 0) return;
-    Enter();
+    MakeDeviceCurrent();
     std::vector<cuda::DecodeSlot> slots(B);
     for (int64_t j = 0; j < B; ++j) {
       const DecodeSession& ds = sessions[j];
@@ -380,18 +385,19 @@ class CudaBackend final : public Backend {
           decode_partials_floats_) {
         splits = 1;
       }
-      Note(cuda::DecodeAttentionSplit(q.data(), q.stride(), k_new.data(), k_new.stride(),
-                                      v_new.data(), v_new.stride(), d, static_cast<int>(B),
-                                      s.num_heads, s.num_kv_heads, s.head_dim, s.scale, splits,
-                                      decode_partials_, out.data(), out.stride(), ctx_->stream),
-           "DecodeAttention (split over keys)");
+      KeepFirstError(
+          cuda::DecodeAttentionSplit(q.data(), q.stride(), k_new.data(), k_new.stride(),
+                                     v_new.data(), v_new.stride(), d, static_cast<int>(B),
+                                     s.num_heads, s.num_kv_heads, s.head_dim, s.scale, splits,
+                                     decode_partials_, out.data(), out.stride(), ctx_->stream),
+          "DecodeAttention (split over keys)");
       return;
     }
-    Note(cuda::DecodeAttention(q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(),
-                               v_new.stride(), d, static_cast<int>(B), s.num_heads,
-                               s.num_kv_heads, s.head_dim, s.scale, out.data(), out.stride(),
-                               ctx_->stream),
-         "DecodeAttention");
+    KeepFirstError(
+        cuda::DecodeAttention(q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(),
+                              v_new.stride(), d, static_cast<int>(B), s.num_heads, s.num_kv_heads,
+                              s.head_dim, s.scale, out.data(), out.stride(), ctx_->stream),
+        "DecodeAttention");
   }
 
   void AttentionProbs(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
@@ -400,28 +406,31 @@ class CudaBackend final : public Backend {
     VLA_CHECK(probs.rows() == q.rows() * s.num_heads && probs.cols() == k.rows());
     VLA_CHECK(key_visible.empty() || static_cast<int64_t>(key_visible.size()) == k.rows());
     VLA_CHECK(s.head_dim <= cuda::kMaxHeadDim);
-    Enter();
+    MakeDeviceCurrent();
     cuda::AttentionArgs a;
     if (!FillAttentionArgs(q, q_pos, k, key_visible, s, &a)) return;
     if (!Launching()) return;
-    Note(cuda::AttentionProbs(a, probs.data(), probs.stride(), ctx_->stream), "AttentionProbs");
+    KeepFirstError(cuda::AttentionProbs(a, probs.data(), probs.stride(), ctx_->stream),
+                   "AttentionProbs");
   }
 
   void HeadMean(const Tensor& probs, int num_heads, const Tensor& head_mean) override {
     VLA_CHECK(probs.rows() == head_mean.rows() * num_heads && probs.cols() == head_mean.cols());
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cuda::HeadMean(probs.data(), probs.stride(), num_heads, head_mean.data(),
-                        head_mean.stride(), head_mean.rows(), head_mean.cols(), ctx_->stream),
-         "HeadMean");
+    KeepFirstError(
+        cuda::HeadMean(probs.data(), probs.stride(), num_heads, head_mean.data(),
+                       head_mean.stride(), head_mean.rows(), head_mean.cols(), ctx_->stream),
+        "HeadMean");
   }
 
   void RowEntropy(const Tensor& x, const Tensor& out) override {
     VLA_CHECK(out.rows() == 1 && out.cols() == x.rows());
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cuda::RowEntropy(x.data(), x.stride(), x.rows(), x.cols(), out.data(), ctx_->stream),
-         "RowEntropy");
+    KeepFirstError(
+        cuda::RowEntropy(x.data(), x.stride(), x.rows(), x.cols(), out.data(), ctx_->stream),
+        "RowEntropy");
   }
 
   void Patchify(const Tensor& image, int height, int width, int patch,
@@ -429,18 +438,18 @@ class CudaBackend final : public Backend {
     const int gh = height / patch, gw = width / patch;
     VLA_CHECK(image.rows() == 3 * height && image.cols() == width);
     VLA_CHECK(patches.rows() == gh * gw && patches.cols() == 3 * patch * patch);
-    Enter();
+    MakeDeviceCurrent();
     if (!Launching()) return;
-    Note(cuda::Patchify(image.data(), image.stride(), height, width, patch, patches.data(),
-                        patches.stride(), ctx_->stream),
-         "Patchify");
+    KeepFirstError(cuda::Patchify(image.data(), image.stride(), height, width, patch,
+                                  patches.data(), patches.stride(), ctx_->stream),
+                   "Patchify");
   }
 
   absl::StatusOr<std::vector<int32_t>> ArgmaxRows(const Tensor& x, bool round_bf16) override {
     // Activations are bf16 already, so `round_bf16` changes nothing here.
     RETURN_IF_ERROR(RefuseInScope("ArgmaxRows"));
     RETURN_IF_ERROR(deferred_);
-    Enter();
+    MakeDeviceCurrent();
     std::vector<int32_t> out(x.rows());
     if (x.rows() == 0) return out;
     ASSIGN_OR_RETURN(Tensor idx, Alloc(x.rows(), 2));  // 4 bytes (two bf16 slots) per row
@@ -454,13 +463,13 @@ class CudaBackend final : public Backend {
 
   bool BeginGraph(uint64_t key) override {
     if (!deferred_.ok()) return false;
-    Enter();
+    MakeDeviceCurrent();
     return graphs_->Begin(key);
   }
   absl::Status EndGraph() override {
-    Enter();
+    MakeDeviceCurrent();
     absl::Status s = graphs_->End();
-    if (!s.ok() && !absl::IsAborted(s)) NoteStatus(s);
+    if (!s.ok() && !absl::IsAborted(s)) KeepFirstError(s);
     return s;
   }
   GraphStats graph_stats() const override {
@@ -505,7 +514,8 @@ class CudaBackend final : public Backend {
     return absl::OkStatus();
   }
 
-  void Enter() const { cudaSetDevice(ctx_->device); }
+  // Makes this backend's device the calling thread's current one (every op does first).
+  void MakeDeviceCurrent() const { cudaSetDevice(ctx_->device); }
 
   bool InScope() const { return graphs_->mode() != cuda::GraphScopes::Mode::kOff; }
   // False while a captured scope replays: its ops only stage their host arrays.
@@ -518,14 +528,14 @@ class CudaBackend final : public Backend {
   }
 
   // Keeps the first error of an asynchronous op for the next Synchronize.
-  void Note(cudaError_t e, const char* op) {
+  void KeepFirstError(cudaError_t e, const char* op) {
     if (e != cudaSuccess && deferred_.ok()) {
       deferred_ = absl::InternalError(absl::StrCat("CUDA error in ", op, " on ", name_, ": ",
                                                    cudaGetErrorName(e), ": ",
                                                    cudaGetErrorString(e)));
     }
   }
-  void NoteStatus(const absl::Status& s) {
+  void KeepFirstError(const absl::Status& s) {
     if (!s.ok() && deferred_.ok()) deferred_ = s;
   }
 
@@ -563,14 +573,14 @@ class CudaBackend final : public Backend {
     size_t off = 0;
     absl::Status s = ReserveRing(bytes, &off);
     if (!s.ok()) {
-      NoteStatus(s);
+      KeepFirstError(s);
       return nullptr;
     }
     std::memcpy(host_ring_ + off, host, bytes);
     cudaError_t e = cudaMemcpyAsync(dev_ring_ + off, host_ring_ + off, bytes,
                                     cudaMemcpyHostToDevice, ctx_->stream);
     if (e != cudaSuccess) {
-      Note(e, "staging copy");
+      KeepFirstError(e, "staging copy");
       return nullptr;
     }
     recent_[recent_next_] = StagedArray{ring_lap_, off, bytes};
@@ -611,14 +621,14 @@ class CudaBackend final : public Backend {
                bool accumulate) {
     VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && y.cols() == w.rows());
     if (x.rows() == 0 || y.cols() == 0) return;
-    Enter();
+    MakeDeviceCurrent();
     if (options_.skinny_gemv && x.rows() <= cuda::kMaxGemvRows &&
         cuda::GemvSupports(x.data(), x.stride(), w.data(), w.stride(), x.rows(), x.cols())) {
       if (!Launching()) return;
-      Note(cuda::Gemv(x.data(), x.stride(), w.data(), w.stride(),
-                      bias.empty() ? nullptr : bias.data(), y.data(), y.stride(), x.rows(),
-                      w.rows(), x.cols(), accumulate, ctx_->stream),
-           "MatMul (gemv)");
+      KeepFirstError(cuda::Gemv(x.data(), x.stride(), w.data(), w.stride(),
+                                bias.empty() ? nullptr : bias.data(), y.data(), y.stride(),
+                                x.rows(), w.rows(), x.cols(), accumulate, ctx_->stream),
+                     "MatMul (gemv)");
       return;
     }
     Gemm(x, w, bias, y, accumulate);
@@ -653,7 +663,7 @@ class CudaBackend final : public Backend {
     if (it == plans_.end()) it = plans_.emplace(key, MakeGemmPlan(key)).first;
     GemmPlan& p = it->second;
     if (!p.ok) {
-      Note(cudaErrorNotSupported, "MatMul (no cuBLASLt algorithm for this shape)");
+      KeepFirstError(cudaErrorNotSupported, "MatMul (no cuBLASLt algorithm for this shape)");
       return;
     }
     if (!Launching()) return;
@@ -666,9 +676,9 @@ class CudaBackend final : public Backend {
         cublasLtMatmul(lt_, p.desc, &alpha, w.data(), p.a, x.data(), p.b, &beta, y.data(), p.c,
                        y.data(), p.c, &p.algo, workspace_, kWorkspaceBytes, ctx_->stream);
     if (st != CUBLAS_STATUS_SUCCESS) {
-      NoteStatus(absl::InternalError(absl::StrCat("cublasLtMatmul failed (status ",
-                                                  static_cast<int>(st), ") for M=", M, " N=", N,
-                                                  " K=", K)));
+      KeepFirstError(
+          absl::InternalError(absl::StrCat("cublasLtMatmul failed (status ", static_cast<int>(st),
+                                           ") for M=", M, " N=", N, " K=", K)));
     }
   }
 

@@ -314,7 +314,7 @@ absl::StatusOr<std::vector<int>> Tokenizer::OpenVlaPromptIds(std::string_view in
   if (TrimAsciiWhitespace(instruction).empty()) {
     return absl::InvalidArgumentError("instruction is empty");
   }
-  if (const size_t bad = FindInvalidUtf8(instruction); bad != std::string_view::npos) {
+  if (const size_t bad = InvalidUtf8Offset(instruction); bad != std::string_view::npos) {
     return absl::InvalidArgumentError(
         absl::StrCat("instruction is not valid UTF-8 (byte ", bad, " of ", instruction.size(),
                      ": 0x", absl::Hex(static_cast<unsigned char>(instruction[bad]),

@@ -138,7 +138,7 @@ const char* UnicodeLowerVersion() {
   return kVersion->c_str();
 }
 
-size_t FindInvalidUtf8(std::string_view text) {
+size_t InvalidUtf8Offset(std::string_view text) {
   char32_t cp;
   for (size_t i = 0; i < text.size();) {
     const size_t n = DecodeOne(text, i, &cp);
@@ -185,7 +185,7 @@ bool IsCaseIgnorable(char32_t c) { return InRanges(kCaseIgnorable, c); }
 bool IsCasedNotIgnorable(char32_t c) { return InRanges(kCasedNotIgnorable, c); }
 
 absl::StatusOr<std::string> PythonLower(std::string_view utf8) {
-  if (const size_t bad = FindInvalidUtf8(utf8); bad != std::string_view::npos) {
+  if (const size_t bad = InvalidUtf8Offset(utf8); bad != std::string_view::npos) {
     return absl::InvalidArgumentError(
         absl::StrCat("invalid UTF-8 at byte ", bad, " (0x",
                      absl::Hex(static_cast<unsigned char>(utf8[bad]), absl::kZeroPad2), ")"));

@@ -23,7 +23,7 @@ const char* UnicodeLowerVersion();
 // Offset of the first byte of `text` that is not part of well-formed UTF-8, or npos. Well-formed
 // is what Python's strict bytes.decode("utf-8") accepts: no overlong forms, no surrogates
 // (U+D800..U+DFFF), nothing above U+10FFFF, no truncated sequences.
-size_t FindInvalidUtf8(std::string_view text);
+size_t InvalidUtf8Offset(std::string_view text);
 
 // `utf8`.lower() as Python 3 computes it. InvalidArgument when `utf8` is not well-formed UTF-8.
 absl::StatusOr<std::string> PythonLower(std::string_view utf8);

@@ -93,7 +93,7 @@ TEST(UnicodeLowerTest, EveryCodePointLowersAsPython) {
     const int n = LowerCodePoint(c, got);
     const bool cp_ok = std::vector<char32_t>(got, got + n) == expected;
     const std::string text = Utf8(c);
-    ASSERT_EQ(FindInvalidUtf8(text), std::string_view::npos) << U(c);
+    ASSERT_EQ(InvalidUtf8Offset(text), std::string_view::npos) << U(c);
     auto lowered = PythonLower(text);
     ASSERT_TRUE(lowered.ok()) << lowered.status();
     if ((!cp_ok || *lowered != expected_utf8) && ++mismatches <= 10) {
@@ -165,20 +165,20 @@ TEST(UnicodeLowerTest, SpecialCases) {
 
 TEST(UnicodeLowerTest, InvalidUtf8IsRejectedOrKeptByteForByte) {
   for (const auto& v : vectors::kInvalidUtf8) {
-    EXPECT_NE(FindInvalidUtf8(v.text), std::string_view::npos) << Hex(v.text);
+    EXPECT_NE(InvalidUtf8Offset(v.text), std::string_view::npos) << Hex(v.text);
     auto lowered = PythonLower(v.text);
     EXPECT_FALSE(lowered.ok()) << Hex(v.text);
     EXPECT_EQ(lowered.status().code(), absl::StatusCode::kInvalidArgument);
     // As Python's surrogateescape round trip.
     EXPECT_EQ(PythonLowerBytes(v.text), v.lower) << Hex(v.text);
   }
-  EXPECT_EQ(FindInvalidUtf8(std::string("ab\xFF") + "c"), 2u);
-  EXPECT_EQ(FindInvalidUtf8("\xC3\x89\xE2\x82"), 2u);
-  EXPECT_EQ(FindInvalidUtf8(std::string("a\0b", 3)), std::string_view::npos);
+  EXPECT_EQ(InvalidUtf8Offset(std::string("ab\xFF") + "c"), 2u);
+  EXPECT_EQ(InvalidUtf8Offset("\xC3\x89\xE2\x82"), 2u);
+  EXPECT_EQ(InvalidUtf8Offset(std::string("a\0b", 3)), std::string_view::npos);
   // The edges of the well-formed ranges.
   for (const char* s : {"\x7F", "\xC2\x80", "\xDF\xBF", "\xE0\xA0\x80", "\xED\x9F\xBF",
                         "\xEE\x80\x80", "\xEF\xBF\xBF", "\xF0\x90\x80\x80", "\xF4\x8F\xBF\xBF"}) {
-    EXPECT_EQ(FindInvalidUtf8(s), std::string_view::npos) << Hex(s);
+    EXPECT_EQ(InvalidUtf8Offset(s), std::string_view::npos) << Hex(s);
   }
   auto status = PythonLower("ok\xC0\xAF").status();
   EXPECT_NE(status.message().find("byte 2"), std::string::npos) << status;

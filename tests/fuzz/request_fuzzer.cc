@@ -50,9 +50,10 @@ bool ParseLikeTheServer(const std::string& wire, T* msg) {
   if (strict_ok) {
     Check(lenient_ok, "the lenient parse refused a message protobuf parses");
     Check(SameMessage(strict, lenient), "the lenient parse differs from protobuf's");
-    Check(pb::FindInvalidUtf8(strict).empty(), "FindInvalidUtf8 refuses a string protobuf accepts");
+    Check(pb::InvalidUtf8FieldPath(strict).empty(),
+          "InvalidUtf8FieldPath refuses a string protobuf accepts");
   } else if (lenient_ok) {
-    Check(!pb::FindInvalidUtf8(lenient).empty(),
+    Check(!pb::InvalidUtf8FieldPath(lenient).empty(),
           "the lenient parse accepted a message protobuf refuses, without invalid UTF-8");
   }
   grpc::Slice slice(wire.data(), wire.size());

@@ -1,5 +1,5 @@
 // The server's request parsing (proto/vla/v1/request_parsing.h): invalid UTF-8 in a string
-// field survives the parse and is found by FindInvalidUtf8; everything else parses exactly as
+// field survives the parse and is found by InvalidUtf8FieldPath; everything else parses exactly as
 // protobuf parses it. Protobuf's own strict parser is the reference for what is UTF-8.
 #include "vla/v1/request_parsing.h"
 
@@ -74,12 +74,12 @@ TEST(RequestParsingTest, InvalidUtf8SurvivesTheParseAndIsFoundByPath) {
   StreamEpisodeRequest lenient;
   ASSERT_TRUE(ParseKeepingInvalidUtf8(wire, &lenient));
   EXPECT_TRUE(MessageDifferencer::Equals(original, lenient)) << lenient.DebugString();
-  EXPECT_EQ(FindInvalidUtf8(lenient), "start.instruction");
+  EXPECT_EQ(InvalidUtf8FieldPath(lenient), "start.instruction");
 
   lenient.mutable_start()->set_instruction("fine");
-  EXPECT_EQ(FindInvalidUtf8(lenient), "");
+  EXPECT_EQ(InvalidUtf8FieldPath(lenient), "");
   lenient.mutable_step()->set_session_id("\xff");  // the oneof now holds `step`
-  EXPECT_EQ(FindInvalidUtf8(lenient), "step.session_id");
+  EXPECT_EQ(InvalidUtf8FieldPath(lenient), "step.session_id");
 }
 
 TEST(RequestParsingTest, RepeatedStringsAreCheckedElementByElement) {
@@ -90,7 +90,7 @@ TEST(RequestParsingTest, RepeatedStringsAreCheckedElementByElement) {
   GetModelInfoResponse lenient;
   ASSERT_TRUE(ParseKeepingInvalidUtf8(original.SerializeAsString(), &lenient));
   EXPECT_TRUE(MessageDifferencer::Equals(original, lenient)) << lenient.DebugString();
-  EXPECT_EQ(FindInvalidUtf8(lenient), "unnorm_keys");
+  EXPECT_EQ(InvalidUtf8FieldPath(lenient), "unnorm_keys");
 }
 
 TEST(RequestParsingTest, MalformedWireStillFails) {

@@ -150,7 +150,7 @@ bool ParseKeepingInvalidUtf8(std::string_view wire, Message* msg) {
   msg->Clear();
   bool saw_invalid = false;
   if (!MergeLenient(wire, msg, 0, /*stop_at_invalid=*/false, &saw_invalid)) return false;
-  if (!saw_invalid || !FindInvalidUtf8(*msg).empty()) return true;
+  if (!saw_invalid || !InvalidUtf8FieldPath(*msg).empty()) return true;
   // Later values replaced every invalid string (the same field again, or another member of its
   // oneof). The service must still refuse the request: keep the fields up to the first one.
   msg->Clear();
@@ -158,7 +158,7 @@ bool ParseKeepingInvalidUtf8(std::string_view wire, Message* msg) {
   return MergeLenient(wire, msg, 0, /*stop_at_invalid=*/true, &saw_invalid);
 }
 
-std::string FindInvalidUtf8(const Message& msg) {
+std::string InvalidUtf8FieldPath(const Message& msg) {
   const Reflection* refl = msg.GetReflection();
   std::vector<const FieldDescriptor*> fields;
   refl->ListFields(msg, &fields);  // set fields, in field-number order
@@ -174,7 +174,7 @@ std::string FindInvalidUtf8(const Message& msg) {
       } else if (f->cpp_type() == FieldDescriptor::CPPTYPE_MESSAGE) {
         const Message& sub =
             f->is_repeated() ? refl->GetRepeatedMessage(msg, f, i) : refl->GetMessage(msg, f);
-        if (std::string path = FindInvalidUtf8(sub); !path.empty()) {
+        if (std::string path = InvalidUtf8FieldPath(sub); !path.empty()) {
           return f->name() + "." + path;
         }
       }

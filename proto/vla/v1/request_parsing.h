@@ -8,7 +8,8 @@
 // in Debian's protobuf 3.21. gRPC's extension point for message (de)serialization is
 // grpc::SerializationTraits: the specializations below parse as usual and, only when that fails,
 // again with ParseKeepingInvalidUtf8. The service then rejects the request explicitly
-// (FindInvalidUtf8, server/policy_service.cc). Every other malformed message still fails.
+// (CheckUtf8 over InvalidUtf8FieldPath, server/proto_convert.cc). Every other malformed message
+// still fails.
 //
 // protoc's gRPC plugin includes this header from policy.grpc.pb.h (additional_header_includes,
 // proto/CMakeLists.txt), so every translation unit that instantiates the generated service or
@@ -28,7 +29,7 @@ namespace vla::v1 {
 // Parses `wire` into `msg` (cleared first) like ParseFromString, except that a string field (at
 // any depth) whose bytes are not UTF-8 keeps those bytes instead of failing the parse. false:
 // `wire` is not a well-formed message of that type. `msg` is what protobuf's parse would give,
-// the invalid bytes included, with one exception that keeps FindInvalidUtf8(*msg) non-empty
+// the invalid bytes included, with one exception that keeps InvalidUtf8FieldPath(*msg) non-empty
 // whenever the wire holds an invalid string: when later values replaced every such string (the
 // same field again, another member of its oneof), `msg` holds the fields up to the first one.
 bool ParseKeepingInvalidUtf8(std::string_view wire, google::protobuf::Message* msg);
@@ -36,7 +37,7 @@ bool ParseKeepingInvalidUtf8(std::string_view wire, google::protobuf::Message* m
 // The dotted path ("session_id", "step.session_id", "unnorm_keys") of the first string field, in
 // field-number order and depth first, whose value is not valid UTF-8 (RFC 3629: no overlong
 // forms, surrogates or code points above U+10FFFF); empty when every string is valid.
-std::string FindInvalidUtf8(const google::protobuf::Message& msg);
+std::string InvalidUtf8FieldPath(const google::protobuf::Message& msg);
 
 bool IsValidUtf8(std::string_view s);
 
