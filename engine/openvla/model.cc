@@ -235,7 +235,7 @@ struct OpenVlaModel::Impl {
     if (dump) dump(name, t);
   }
 
-  absl::StatusOr<Tensor> Alloc(int64_t r, int64_t c) { return be->Alloc(r, c); }
+  absl::StatusOr<Tensor> Alloc(int64_t rows, int64_t cols) { return be->Alloc(rows, cols); }
 
   // One tower's input tokens [B * (prefix + 256), width]: per image its class and register
   // tokens, then its patches (the planes of this tower at `channel_offset`) projected and
@@ -868,14 +868,14 @@ struct OpenVlaModel::Impl {
     return absl::OkStatus();
   }
 
-  absl::StatusOr<Tensor> Logits(const Tensor& x, std::span<const int32_t> rows) {
-    const auto& t = cfg.text;
-    ASSIGN_OR_RETURN(Tensor sel, Alloc(static_cast<int64_t>(rows.size()), t.hidden_size));
-    be->GatherRows(x, rows, sel);
-    ASSIGN_OR_RETURN(Tensor normed, Alloc(sel.rows(), t.hidden_size));
-    be->RmsNorm(sel, final_norm, t.rms_norm_eps, normed);
+  absl::StatusOr<Tensor> Logits(const Tensor& hidden, std::span<const int32_t> rows) {
+    const auto& text = cfg.text;
+    ASSIGN_OR_RETURN(Tensor picked, Alloc(static_cast<int64_t>(rows.size()), text.hidden_size));
+    be->GatherRows(hidden, rows, picked);
+    ASSIGN_OR_RETURN(Tensor normed, Alloc(picked.rows(), text.hidden_size));
+    be->RmsNorm(picked, final_norm, text.rms_norm_eps, normed);
     Dump("llm.final_norm", normed);
-    ASSIGN_OR_RETURN(Tensor logits, Alloc(sel.rows(), t.vocab_size));
+    ASSIGN_OR_RETURN(Tensor logits, Alloc(picked.rows(), text.vocab_size));
     be->MatMul(normed, lm_head, Tensor(), logits);
     return logits;
   }
@@ -887,39 +887,42 @@ struct OpenVlaModel::Impl {
   // replays one captured graph for every pass of that structure; the positions, tokens, caches
   // and masks travel as host spans, which the contract lets change.
   absl::Status Decode(std::span<DecodeItem> items) {
-    const auto& t = cfg.text;
+    const auto& text = cfg.text;
     DecodeInputs in;
     for (size_t i = 0; i < items.size(); ++i) {
-      const auto& it = items[i];
-      const int n = it.num_inputs();
-      if (it.kv == nullptr || it.position < 0 || it.position + n > it.kv->capacity()) {
+      const DecodeItem& item = items[i];
+      const int num_inputs = item.num_inputs();
+      if (item.kv == nullptr || item.position < 0 ||
+          item.position + num_inputs > item.kv->capacity()) {
         return absl::InvalidArgumentError("decode position outside the KV cache");
       }
-      for (int j = 0; j < n; ++j) {
-        const int token = it.input(j);
-        if (token < 0 || token >= t.vocab_size) {
-          return absl::InvalidArgumentError(absl::StrCat("token id ", token, " outside the vocabulary"));
+      for (int j = 0; j < num_inputs; ++j) {
+        const int token = item.input(j);
+        if (token < 0 || token >= text.vocab_size) {
+          return absl::InvalidArgumentError(
+              absl::StrCat("token id ", token, " outside the vocabulary"));
         }
         in.ids.push_back(token);
-        in.pos.push_back(it.position + j);
+        in.pos.push_back(item.position + j);
         in.row_item.push_back(static_cast<int32_t>(i));
       }
     }
     // Per layer and item: the key mask over the item's last row's range (empty: all visible);
     // row r sees its prefix [0, pos[r]].
-    in.visible.resize(t.num_hidden_layers);
+    in.visible.resize(text.num_hidden_layers);
     uint64_t key = 1469598103934665603ull;  // FNV-1a over the pass's structure
-    auto mix = [&key](uint64_t v) { key = (key ^ v) * 1099511628211ull; };
+    auto mix = [&key](uint64_t value) { key = (key ^ value) * 1099511628211ull; };
     mix(in.ids.size());
-    for (const auto& it : items) mix(static_cast<uint64_t>(it.num_inputs()));
-    for (int l = 0; l < t.num_hidden_layers; ++l) {
-      in.visible[l].resize(items.size());
+    for (const DecodeItem& item : items) mix(static_cast<uint64_t>(item.num_inputs()));
+    for (int layer = 0; layer < text.num_hidden_layers; ++layer) {
+      in.visible[layer].resize(items.size());
       for (size_t i = 0; i < items.size(); ++i) {
-        in.visible[l][i] = VisibleKeys(items[i].plan, l, items[i].position + items[i].num_inputs());
+        in.visible[layer][i] =
+            VisibleKeys(items[i].plan, layer, items[i].position + items[i].num_inputs());
       }
       // Per row: whether it has a mask and its length's 64-byte bucket (the staging layout).
       for (size_t r = 0; r < in.pos.size(); ++r) {
-        mix(in.visible[l][in.row_item[r]].empty() ? 0 : 1 + (in.pos[r] + 1 + 63) / 64);
+        mix(in.visible[layer][in.row_item[r]].empty() ? 0 : 1 + (in.pos[r] + 1 + 63) / 64);
       }
     }
     if (!dump && be->BeginGraph(key)) {  // dumps read tensors back: no scope
@@ -945,67 +948,72 @@ struct OpenVlaModel::Impl {
   // The pass's ops: embedding, every layer (batched attention over each item's cache) and the
   // logits of every row. No read-back (it may run inside a graph scope).
   absl::StatusOr<Tensor> DecodeLayers(std::span<DecodeItem> items, const DecodeInputs& in) {
-    const auto& t = cfg.text;
-    const int64_t d = t.hidden_size, kvd = static_cast<int64_t>(t.num_key_value_heads) * t.head_dim();
-    const int64_t R = static_cast<int64_t>(in.ids.size());
-    ASSIGN_OR_RETURN(Tensor x, Alloc(R, d));
-    be->EmbedRows(embed, in.ids, x);
-    const int64_t m = t.intermediate_size;
-    ASSIGN_OR_RETURN(Tensor h, Alloc(R, d));
-    ASSIGN_OR_RETURN(Tensor qkv, Alloc(R, d + 2 * kvd));
-    ASSIGN_OR_RETURN(Tensor attn, Alloc(R, d));
-    ASSIGN_OR_RETURN(Tensor gu, Alloc(R, 2 * m));
-    ASSIGN_OR_RETURN(Tensor g, Alloc(R, m));
-    const Tensor q = qkv.ColSlice(0, d), k = qkv.ColSlice(d, d + kvd),
-                 v = qkv.ColSlice(d + kvd, d + 2 * kvd);
-    AttentionShape as{t.num_attention_heads, t.num_key_value_heads, t.head_dim(),
-                      1.0f / std::sqrt(static_cast<float>(t.head_dim())), true};
-    std::vector<DecodeSession> sessions(R);
-    for (int l = 0; l < t.num_hidden_layers; ++l) {
-      const LlamaLayer& ly = layers[l];
-      be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
-      be->MatMul(h, ly.wqkv, Tensor(), qkv);
-      be->Rope(qkv.ColSlice(0, d + kvd), in.pos, t.head_dim(), t.rope_theta);  // Q and K heads
-      for (int64_t r = 0; r < R; ++r) {
-        const DecodeItem& it = items[in.row_item[r]];
-        const std::vector<uint8_t>& vis = in.visible[l][in.row_item[r]];
-        sessions[r] = DecodeSession{
-            it.kv->k(l), it.kv->v(l), in.pos[r],
-            vis.empty() ? std::span<const uint8_t>() : std::span<const uint8_t>(vis.data(), in.pos[r] + 1)};
+    const auto& text = cfg.text;
+    const int64_t hidden_size = text.hidden_size;
+    const int64_t kv_width = static_cast<int64_t>(text.num_key_value_heads) * text.head_dim();
+    const int64_t num_rows = static_cast<int64_t>(in.ids.size());
+    ASSIGN_OR_RETURN(Tensor hidden, Alloc(num_rows, hidden_size));
+    be->EmbedRows(embed, in.ids, hidden);
+    const int64_t mlp_width = text.intermediate_size;
+    ASSIGN_OR_RETURN(Tensor normed, Alloc(num_rows, hidden_size));
+    ASSIGN_OR_RETURN(Tensor qkv, Alloc(num_rows, hidden_size + 2 * kv_width));
+    ASSIGN_OR_RETURN(Tensor attn, Alloc(num_rows, hidden_size));
+    ASSIGN_OR_RETURN(Tensor gate_up, Alloc(num_rows, 2 * mlp_width));
+    ASSIGN_OR_RETURN(Tensor gated, Alloc(num_rows, mlp_width));
+    const Tensor query = qkv.ColSlice(0, hidden_size),
+                 key = qkv.ColSlice(hidden_size, hidden_size + kv_width),
+                 value = qkv.ColSlice(hidden_size + kv_width, hidden_size + 2 * kv_width);
+    const AttentionShape shape{text.num_attention_heads, text.num_key_value_heads, text.head_dim(),
+                               1.0f / std::sqrt(static_cast<float>(text.head_dim())), true};
+    std::vector<DecodeSession> sessions(num_rows);
+    for (int layer = 0; layer < text.num_hidden_layers; ++layer) {
+      const LlamaLayer& weights = layers[layer];
+      be->RmsNorm(hidden, weights.in_norm, text.rms_norm_eps, normed);
+      be->MatMul(normed, weights.wqkv, Tensor(), qkv);
+      be->Rope(qkv.ColSlice(0, hidden_size + kv_width), in.pos, text.head_dim(),
+               text.rope_theta);  // Q and K heads
+      for (int64_t r = 0; r < num_rows; ++r) {
+        const DecodeItem& item = items[in.row_item[r]];
+        const std::vector<uint8_t>& visible = in.visible[layer][in.row_item[r]];
+        sessions[r] = DecodeSession{item.kv->k(layer), item.kv->v(layer), in.pos[r],
+                                    visible.empty()
+                                        ? std::span<const uint8_t>()
+                                        : std::span<const uint8_t>(visible.data(), in.pos[r] + 1)};
       }
-      be->DecodeAttention(q, k, v, sessions, as, attn);
-      be->MatMulAdd(attn, ly.wo, x);
-      be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
-      be->MatMul(h, ly.gate_up, Tensor(), gu);
-      be->SiluMul(gu.ColSlice(0, m), gu.ColSlice(m, 2 * m), g);
-      be->MatMulAdd(g, ly.down, x);
+      be->DecodeAttention(query, key, value, sessions, shape, attn);
+      be->MatMulAdd(attn, weights.wo, hidden);
+      be->RmsNorm(hidden, weights.post_norm, text.rms_norm_eps, normed);
+      be->MatMul(normed, weights.gate_up, Tensor(), gate_up);
+      be->SiluMul(gate_up.ColSlice(0, mlp_width), gate_up.ColSlice(mlp_width, 2 * mlp_width),
+                  gated);
+      be->MatMulAdd(gated, weights.down, hidden);
     }
-    std::vector<int32_t> all(R);
-    for (int64_t r = 0; r < R; ++r) all[r] = static_cast<int32_t>(r);
-    return Logits(x, all);
+    std::vector<int32_t> all(num_rows);
+    for (int64_t r = 0; r < num_rows; ++r) all[r] = static_cast<int32_t>(r);
+    return Logits(hidden, all);
   }
 
   // Reads the pass's results back: every row's argmax, and the logits items asked for.
   absl::Status FinishDecode(std::span<DecodeItem> items, const Tensor& logits) {
-    const auto& t = cfg.text;
+    const int vocab = cfg.text.vocab_size;
     ASSIGN_OR_RETURN(std::vector<int32_t> next, be->ArgmaxRows(logits, false));
     bool any_logits = false;
-    for (const auto& it : items) any_logits |= it.want_logits;
+    for (const DecodeItem& item : items) any_logits |= item.want_logits;
     std::vector<float> host;
     if (any_logits) {
       host.resize(logits.numel());
       RETURN_IF_ERROR(be->Download(logits, host));
     }
-    int64_t r = 0;
-    for (auto& it : items) {
-      const int n = it.num_inputs();
-      it.next_tokens.assign(next.begin() + r, next.begin() + r + n);
-      it.next_token = it.next_tokens.back();
-      const int64_t last = r + n - 1;
-      if (it.want_logits) {
-        it.logits.assign(host.begin() + last * t.vocab_size, host.begin() + (last + 1) * t.vocab_size);
+    int64_t row = 0;
+    for (DecodeItem& item : items) {
+      const int num_inputs = item.num_inputs();
+      item.next_tokens.assign(next.begin() + row, next.begin() + row + num_inputs);
+      item.next_token = item.next_tokens.back();
+      const int64_t last = row + num_inputs - 1;
+      if (item.want_logits) {
+        item.logits.assign(host.begin() + last * vocab, host.begin() + (last + 1) * vocab);
       }
-      r += n;
+      row += num_inputs;
     }
     return absl::OkStatus();
   }
@@ -1131,52 +1139,52 @@ absl::Status OpenVlaModel::VerifyDecode(std::span<DecodeItem> items, int num_tok
                                         std::vector<std::vector<int>>* drafts,
                                         std::vector<std::vector<int>>* tokens,
                                         std::vector<int>* passes, std::vector<int>* accepted) {
-  const size_t B = items.size();
-  if (options.size() != B || drafts->size() != B || tokens->size() != B) {
+  const size_t batch = items.size();
+  if (options.size() != batch || drafts->size() != batch || tokens->size() != batch) {
     return absl::InvalidArgumentError("VerifyDecode: one option, draft and token list per item");
   }
-  passes->assign(B, 0);
-  accepted->assign(B, 0);
-  std::vector<int> prompt_end(B);
-  for (size_t i = 0; i < B; ++i) {
+  passes->assign(batch, 0);
+  accepted->assign(batch, 0);
+  std::vector<int> prompt_end(batch);
+  for (size_t i = 0; i < batch; ++i) {
     if ((*tokens)[i].empty()) return absl::InvalidArgumentError("VerifyDecode: no known token");
     prompt_end[i] = items[i].position;
-    auto& d = (*drafts)[i];
-    if (static_cast<int>(d.size()) != num_tokens) d.assign(num_tokens, (*tokens)[i].back());
+    std::vector<int>& draft = (*drafts)[i];
+    if (static_cast<int>(draft.size()) != num_tokens) draft.assign(num_tokens, (*tokens)[i].back());
   }
   while (true) {
     std::vector<size_t> active;
-    for (size_t i = 0; i < B; ++i) {
+    for (size_t i = 0; i < batch; ++i) {
       if (static_cast<int>((*tokens)[i].size()) < num_tokens) active.push_back(i);
     }
     if (active.empty()) return absl::OkStatus();
     std::vector<DecodeItem> pass(active.size());
     for (size_t a = 0; a < active.size(); ++a) {
       const size_t i = active[a];
-      const auto& known = (*tokens)[i];
-      const int c = static_cast<int>(known.size());
-      DecodeItem& it = pass[a];
-      it.kv = items[i].kv;
-      it.plan = items[i].plan;
-      it.position = prompt_end[i] + c - 1;
-      it.tokens = {known.back()};
+      const std::vector<int>& known = (*tokens)[i];
+      const int num_known = static_cast<int>(known.size());
+      DecodeItem& item = pass[a];
+      item.kv = items[i].kv;
+      item.plan = items[i].plan;
+      item.position = prompt_end[i] + num_known - 1;
+      item.tokens = {known.back()};
       if (options[i].speculate) {
-        for (int j = c; j + 1 < num_tokens; ++j) it.tokens.push_back((*drafts)[i][j]);
+        for (int j = num_known; j + 1 < num_tokens; ++j) item.tokens.push_back((*drafts)[i][j]);
       }
     }
     RETURN_IF_ERROR(impl_->Decode(pass));
     for (size_t a = 0; a < active.size(); ++a) {
       const size_t i = active[a];
-      auto& known = (*tokens)[i];
-      const int c = static_cast<int>(known.size());
+      std::vector<int>& known = (*tokens)[i];
+      const int num_known = static_cast<int>(known.size());
       (*accepted)[i] += AcceptDraft(pass[a].tokens, pass[a].next_tokens, num_tokens,
                                     options[i].relaxed_bins, &known);
       (*passes)[i]++;
       // Jacobi: predictions past the accepted prefix are the next pass's guesses.
       for (size_t k = 0; k < pass[a].next_tokens.size(); ++k) {
-        const int idx = c + static_cast<int>(k);
-        if (idx >= static_cast<int>(known.size()) && idx < num_tokens) {
-          (*drafts)[i][idx] = pass[a].next_tokens[k];
+        const int index = num_known + static_cast<int>(k);
+        if (index >= static_cast<int>(known.size()) && index < num_tokens) {
+          (*drafts)[i][index] = pass[a].next_tokens[k];
         }
       }
       items[i].next_token = known.back();
