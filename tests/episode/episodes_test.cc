@@ -11,6 +11,7 @@
 #include "engine/backend.h"
 #include "engine/openvla/pipeline.h"
 #include "tests/common/synthetic_rgb_frame.h"
+#include "tests/common/tiny_pipeline.h"
 
 namespace vla::episode {
 namespace {
@@ -22,22 +23,10 @@ constexpr char kInstruction[] = "pick up the black bowl and place it on the plat
 const std::string kA = "aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa";
 const std::string kB = "bbbbbbbbbbbbbbbbbbbbbbbbbbbbbbbb";
 
-class EpisodesTest : public ::testing::Test {
+class EpisodesTest : public test::TinyPipelineTest {
  protected:
-  static void SetUpTestSuite() {
-    openvla::PipelineOptions o;
-    o.model_dir = VLA_DEFAULT_MODEL_DIR;
-    o.kv_budget_bytes = 1LL << 30;
-    auto p = openvla::Pipeline::Create(o, MakeCpuBackend());
-    ASSERT_TRUE(p.ok()) << p.status() << " (build the vla_tiny_model target)";
-    pipe_ = p->release();
-  }
-  static void TearDownTestSuite() {
-    delete pipe_;
-    pipe_ = nullptr;
-  }
   void SetUp() override {
-    ASSERT_NE(pipe_, nullptr);
+    TinyPipelineTest::SetUp();
     EpisodeOptions options;
     options.max_sessions = 3;
     episodes_ = std::make_unique<Episodes>(options, pipe_);
@@ -77,10 +66,8 @@ class EpisodesTest : public ::testing::Test {
     return Run(std::move(batch)).at(0).second.reply;
   }
 
-  static openvla::Pipeline* pipe_;
   std::unique_ptr<Episodes> episodes_;
 };
-openvla::Pipeline* EpisodesTest::pipe_ = nullptr;
 
 TEST_F(EpisodesTest, StartValidatesAndAnswersWithTheSessionsShape) {
   absl::StatusOr<StartReply> r = episodes_->Start(Config(kA));

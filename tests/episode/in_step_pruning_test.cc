@@ -22,6 +22,7 @@
 #include "selection/policy.h"
 #include "episode/step_planner.h"
 #include "tests/common/synthetic_rgb_frame.h"
+#include "tests/common/tiny_pipeline.h"
 
 namespace vla::episode {
 namespace {
@@ -33,21 +34,8 @@ constexpr int kVisual = openvla::kNumVisualTokens;
 
 using test::SyntheticRgbFrame;
 
-class InStepPruningTest : public ::testing::Test {
+class InStepPruningTest : public test::TinyPipelineTest {
  protected:
-  static void SetUpTestSuite() {
-    openvla::PipelineOptions o;
-    o.model_dir = VLA_DEFAULT_MODEL_DIR;
-    o.kv_budget_bytes = 1LL << 30;
-    auto p = openvla::Pipeline::Create(o, MakeCpuBackend());
-    ASSERT_TRUE(p.ok()) << p.status() << " (build the vla_tiny_model target)";
-    pipe_ = p->release();
-  }
-  static void TearDownTestSuite() {
-    delete pipe_;
-    pipe_ = nullptr;
-  }
-  void SetUp() override { ASSERT_NE(pipe_, nullptr); }
 
   std::unique_ptr<openvla::Session> NewSession() {
     auto s = pipe_->NewSession(kInstruction, "bridge_orig");
@@ -102,9 +90,7 @@ class InStepPruningTest : public ::testing::Test {
     return all;
   }
 
-  static openvla::Pipeline* pipe_;
 };
-openvla::Pipeline* InStepPruningTest::pipe_ = nullptr;
 
 TEST_F(InStepPruningTest, FastVDropsTheTokensLayerKMinus1RanksLowestInTheSameStep) {
   const openvla::RgbImage frame = SyntheticRgbFrame(3);

@@ -24,6 +24,7 @@
 #include "selection/policy.h"
 #include "episode/step_planner.h"
 #include "tests/common/synthetic_rgb_frame.h"
+#include "tests/common/tiny_pipeline.h"
 
 namespace vla::episode {
 namespace {
@@ -46,21 +47,8 @@ double RelDiff(const std::vector<float>& a, const std::vector<float>& b) {
   return den == 0 ? num : num / den;
 }
 
-class ReuseExactnessTest : public ::testing::Test {
+class ReuseExactnessTest : public test::TinyPipelineTest {
  protected:
-  static void SetUpTestSuite() {
-    openvla::PipelineOptions o;
-    o.model_dir = VLA_DEFAULT_MODEL_DIR;
-    o.kv_budget_bytes = 1LL << 30;
-    auto p = openvla::Pipeline::Create(o, MakeCpuBackend());
-    ASSERT_TRUE(p.ok()) << p.status() << " (build the vla_tiny_model target)";
-    pipe_ = p->release();
-  }
-  static void TearDownTestSuite() {
-    delete pipe_;
-    pipe_ = nullptr;
-  }
-  void SetUp() override { ASSERT_NE(pipe_, nullptr); }
 
   struct Step {
     StepPlan plan;
@@ -143,9 +131,7 @@ class ReuseExactnessTest : public ::testing::Test {
     return out;
   }
 
-  static openvla::Pipeline* pipe_;
 };
-openvla::Pipeline* ReuseExactnessTest::pipe_ = nullptr;
 
 constexpr PolicyKind kReusePolicies[] = {PolicyKind::kInfoEntropy, PolicyKind::kVisualEntropy,
                                          PolicyKind::kAttentionEntropy, PolicyKind::kStaticCombined,
