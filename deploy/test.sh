@@ -31,11 +31,15 @@ step "ctest"
 # suites; the two libFuzzer targets (same build) for VLA_FUZZ_SECONDS each (60) from their
 # committed seeds; TSan over the engine worker's threaded tests (tests/sanitize/run.sh says what
 # runs where and why). Any report fails. VLA_SANITIZERS=on (default) | off.
+# Bounds: at least twice a step's time on an idle machine. Measured on the 2-core dev machine
+# while two other builds ran (2026-12-21): ctest 12 min, ASan 37 min (its clang build 33 min,
+# bounded by VLA_SANITIZE_BUILD_TIMEOUT_S, default 50 min, in tests/sanitize/run.sh), fuzz
+# 2.5 min, TSan 7.5 min, the Python client 0.5 min, the golden regeneration 2 min.
 if [[ "${VLA_SANITIZERS:-on}" == off ]]; then
   step "sanitizer and fuzz runs skipped (VLA_SANITIZERS=off)"
 else
   step "tests/sanitize/run.sh asan build-asan"
-  JOBS="$JOBS" timeout 1500 tests/sanitize/run.sh asan build-asan
+  JOBS="$JOBS" timeout 3600 tests/sanitize/run.sh asan build-asan
   step "tests/fuzz/run.sh build-asan (${VLA_FUZZ_SECONDS:-60} s per target)"
   JOBS="$JOBS" timeout 600 tests/fuzz/run.sh build-asan
   step "tests/sanitize/run.sh tsan build-tsan"

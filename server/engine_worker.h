@@ -28,6 +28,7 @@
 namespace vla::server {
 
 // The episode layer's request and reply types, as the transports name them.
+using episode::DecodeModeName;
 using episode::EndReply;
 using episode::EpisodeConfig;
 using episode::IsValidSessionId;

@@ -6,8 +6,9 @@
 # Makes (or keeps) VENV, a `--system-site-packages` venv on PYTHON (Debian's packages stay
 # visible), with REQUIREMENTS installed as exact pins (`--no-deps --only-binary=:all:`). The
 # file VENV/STAMP holds the requirements' sha256 plus EXTRA: when it matches, nothing is done.
-# Exits 75 when PyPI is unreachable (PROBE: a package name to look up), 1 when pip fails
-# otherwise. Needs a `say` function in the caller.
+# Exits 75 when the package index pip is configured with is unreachable (PROBE: a package name
+# pip looks up there with `pip index versions`), 1 when pip fails otherwise. Needs a `say`
+# function in the caller.
 pinned_venv() {
   local venv=$1 py=$2 req=$3 stamp="$1/$4" extra=$5 probe=$6 pip_timeout=$7
   local stamp_want
@@ -25,8 +26,10 @@ pinned_venv() {
   say "pip install --no-deps -r $req"
   if ! timeout "$pip_timeout" "$venv/bin/python" -m pip install --disable-pip-version-check \
       --no-input --no-deps --only-binary=:all: --timeout 60 --retries 2 -r "$req"; then
-    if ! timeout 30 "$venv/bin/python" -c "import urllib.request as u; u.urlopen('https://pypi.org/simple/$probe/', timeout=20)" 2>/dev/null; then
-      say "PyPI is not reachable"
+    # Whether the index pip is configured with (pip.conf, PIP_INDEX_URL: a mirror too) answers.
+    if ! timeout 60 "$venv/bin/python" -m pip index versions --disable-pip-version-check \
+        --no-input --timeout 20 --retries 1 "$probe" >/dev/null 2>&1; then
+      say "the package index is not reachable"
       exit 75
     fi
     say "pip install failed"

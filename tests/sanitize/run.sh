@@ -53,7 +53,7 @@ esac
 step "configure $dir ($mode)"
 vla_sanitizer_configure "$dir" "$mode"
 step "build ${targets[*]} in $dir (-j $jobs)"
-timeout "${VLA_SANITIZE_BUILD_TIMEOUT_S:-1800}" cmake --build "$dir" --target "${targets[@]}" -j "$jobs"
+timeout "${VLA_SANITIZE_BUILD_TIMEOUT_S:-3000}" cmake --build "$dir" --target "${targets[@]}" -j "$jobs"
 vla_sanitizer_env
 for run in "${runs[@]}"; do
   read -r labels tests exclude <<<"$run"
