@@ -17,11 +17,26 @@
 #include <string>
 #include <string_view>
 
+#include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "engine/checkpoint/safetensors.h"
 #include "engine/core/tensor.h"
 
 namespace vla {
+
+// The error of a backend whose device can run nothing more (a sticky CUDA error: an illegal
+// address, a launch failure, an uncorrectable ECC error, ...): code UNAVAILABLE with a payload
+// that IsDeviceLost recognises. Every later call of that backend fails the same way; the process
+// should stop serving and exit so that its supervisor starts a fresh one.
+absl::Status DeviceLostError(absl::string_view message);
+bool IsDeviceLost(const absl::Status& status);
+
+// Faults a backend can be made to have, for testing what serves on it (Backend::InjectFault).
+enum class InjectedFault {
+  kDeviceLost,   // every later call fails as after a sticky device error (DeviceLostError)
+  kOutOfMemory,  // the next Alloc fails with RESOURCE_EXHAUSTED, as a full device would
+};
 
 struct AttentionShape {
   int num_heads = 0;
@@ -29,6 +44,9 @@ struct AttentionShape {
   int head_dim = 0;
   float scale = 0.0f;    // usually 1/sqrt(head_dim)
   bool causal = false;   // key visible iff key_pos <= query_pos (absolute positions)
+  // DecodeAttention only: > 0 rotates q and k_new in place first (rotate-half RoPE with this base
+  // at each row's position, as Rope does), so the caller needs no Rope of its own.
+  float rope_theta = 0.0f;
 };
 
 // One session's part of a batched decode attention (Backend::DecodeAttention).
@@ -71,6 +89,14 @@ class Backend {
                          const Tensor& y) = 0;
   // Row-wise RMSNorm (Llama): x * rsqrt(mean(x²) + eps) * w.
   virtual void RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& y) = 0;
+  // y = RmsNorm(x, norm_w, eps) · wᵀ: a Llama layer's input norm and its QKV product in one op
+  // (fused into the product where the backend can: the normalized rows need not exist).
+  virtual void RmsNormMatMul(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                             const Tensor& y) = 0;
+  // y [M, N] = silu(h · w[0:N]ᵀ) * (h · w[N:2N]ᵀ) with h = RmsNorm(x, norm_w, eps) and w the
+  // stacked [gate; up] weight [2N, K]: the first half of a Llama MLP in one op.
+  virtual void RmsNormGateUp(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                             const Tensor& y) = 0;
   // In place: exact (erf) GELU.
   virtual void Gelu(const Tensor& x) = 0;
   // out = silu(gate) * up.
@@ -98,7 +124,7 @@ class Backend {
   // One decode step of several sessions at once. For each b: row b of k_new / v_new [B, Hkv*hd]
   // is written to row sessions[b].position of that session's caches, then out row b = causal
   // attention of q row b (at that position) over cache rows [0, position], masked by
-  // key_visible. shape.causal is implied.
+  // key_visible. shape.causal is implied; shape.rope_theta > 0 rotates q and k_new first.
   virtual void DecodeAttention(const Tensor& q, const Tensor& k_new, const Tensor& v_new,
                                std::span<const DecodeSession> sessions,
                                const AttentionShape& shape, const Tensor& out) = 0;
@@ -140,6 +166,12 @@ class Backend {
   };
   virtual GraphStats graph_stats() const { return {}; }
 
+  // Testing: from now on the backend behaves as if `fault` had happened (on CUDA kDeviceLost is
+  // a real one: a kernel that traps). Default: UNIMPLEMENTED.
+  virtual absl::Status InjectFault(InjectedFault fault) {
+    return absl::UnimplementedError(name() + " cannot inject faults");
+  }
+
   // Bytes this backend could still allocate now: the device's free memory (CUDA), the host's
   // MemAvailable (CPU). UNIMPLEMENTED where unknown. Sizes "auto" budgets (PipelineOptions).
   virtual absl::StatusOr<int64_t> AvailableMemoryBytes() {
@@ -152,19 +184,32 @@ std::unique_ptr<Backend> MakeCpuBackend();
 // The CUDA backend on device `device_index` (bf16 weights and activations, f32 accumulation).
 // UNAVAILABLE when this build has no CUDA backend or the device cannot be used; the message
 // says which.
+// The kernels that can run Backend::Attention (the prefill and the vision towers) on CUDA. A
+// shape the chosen kernel does not support runs on the next one down the list.
+enum class CudaAttentionKernel {
+  kTensorCore,  // 64 query rows per block on mma.sync bf16 (FlashAttention-2 tiling); hd <= 128
+  kTiled,       // 16 query rows per block, keys through shared memory, f32 SIMT; even hd
+  kPerRow,      // one block per (query row, head); any shape
+};
+
 struct CudaBackendOptions {
   // GEMMs with M <= 8 on the skinny GEMV kernel (false: every GEMM on cuBLASLt; for comparison).
   bool skinny_gemv = true;
+  // RmsNormMatMul / RmsNormGateUp with M <= 8 as one skinny kernel each (the norm in the
+  // product's prologue, SiLU·mul in its epilogue) rather than norm, product and SiLU·mul apart.
+  bool fused_gemv = true;
   // Graph scopes (Backend::BeginGraph) captured as CUDA graphs, at most this many kept (LRU);
   // 0 turns them off (every scope returns false).
   int max_graphs = 32;
   // DecodeAttention split over keys across blocks (flash-decoding: ≈ 2 blocks per SM at any
   // batch, merged by a second kernel) instead of one block per (row, head). Off by default until
   // the op tests (tests/ops/decode_attention_test.cc runs both) have passed on a GPU.
-  bool split_decode_attention = false;
-  // Attention (prefill, towers) with keys streamed through shared memory once per tile of 16
-  // query rows instead of the per-row kernel; same default and test (attention_test.cc).
-  bool tiled_attention = false;
+  bool split_decode_attention = true;
+  // cuBLASLt's algorithm for each product measured among its heuristic's top candidates, once per
+  // problem class (engine/cuda/gemm_planner.h); false: the heuristic's first choice.
+  bool measure_gemm_algorithms = true;
+  // Which kernel runs Attention (tests/ops/attention_test.cc runs every case on each).
+  CudaAttentionKernel attention_kernel = CudaAttentionKernel::kTensorCore;
 };
 absl::StatusOr<std::unique_ptr<Backend>> MakeCudaBackend(int device_index,
                                                         const CudaBackendOptions& options = {});

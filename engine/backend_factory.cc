@@ -1,11 +1,26 @@
 #include <cstdlib>
 #include <string>
 
+#include "absl/strings/cord.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "engine/backend.h"
 
 namespace vla {
+
+namespace {
+constexpr absl::string_view kDeviceLostPayload = "type.googleapis.com/vla.DeviceLost";
+}  // namespace
+
+absl::Status DeviceLostError(absl::string_view message) {
+  absl::Status s = absl::UnavailableError(absl::StrCat("device lost: ", message));
+  s.SetPayload(kDeviceLostPayload, absl::Cord("1"));
+  return s;
+}
+
+bool IsDeviceLost(const absl::Status& status) {
+  return status.GetPayload(kDeviceLostPayload).has_value();
+}
 
 absl::StatusOr<std::unique_ptr<Backend>> MakeBackendFromSpec(const std::string& spec) {
   if (spec == "cpu") return MakeCpuBackend();

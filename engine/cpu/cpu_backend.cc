@@ -62,6 +62,11 @@ class CpuBackend final : public Backend {
 
   absl::StatusOr<Tensor> Alloc(int64_t rows, int64_t cols) override {
     if (rows < 0 || cols < 0) return absl::InvalidArgumentError("negative tensor size");
+    RETURN_IF_ERROR(InjectedState());
+    if (inject_oom_) {
+      inject_oom_ = false;
+      return absl::ResourceExhaustedError("cannot allocate (injected out-of-memory fault)");
+    }
     const size_t n = static_cast<size_t>(std::max<int64_t>(rows * cols, 1));
     std::shared_ptr<float[]> buf(new (std::nothrow) float[n]());
     if (!buf) return absl::ResourceExhaustedError(absl::StrCat("cannot allocate ", n * 4, " bytes"));
@@ -95,6 +100,7 @@ class CpuBackend final : public Backend {
     if (static_cast<int64_t>(host.size()) != dst.numel()) {
       return absl::InvalidArgumentError("Upload: size mismatch");
     }
+    RETURN_IF_ERROR(InjectedState());
     for (int64_t r = 0; r < dst.rows(); ++r) {
       std::memcpy(dst.row<float>(r), host.data() + r * dst.cols(), dst.cols() * 4);
     }
@@ -105,13 +111,26 @@ class CpuBackend final : public Backend {
     if (static_cast<int64_t>(host.size()) != src.numel()) {
       return absl::InvalidArgumentError("Download: size mismatch");
     }
+    RETURN_IF_ERROR(InjectedState());
     for (int64_t r = 0; r < src.rows(); ++r) {
       std::memcpy(host.data() + r * src.cols(), src.row<float>(r), src.cols() * 4);
     }
     return absl::OkStatus();
   }
 
-  absl::Status Synchronize() override { return absl::OkStatus(); }
+  absl::Status Synchronize() override { return InjectedState(); }
+
+  absl::Status InjectFault(InjectedFault fault) override {
+    switch (fault) {
+      case InjectedFault::kDeviceLost:
+        device_lost_ = true;
+        return absl::OkStatus();
+      case InjectedFault::kOutOfMemory:
+        inject_oom_ = true;
+        return absl::OkStatus();
+    }
+    return absl::InvalidArgumentError("unknown fault");
+  }
 
   void MatMul(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y) override {
     VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && y.cols() == w.rows());
@@ -170,6 +189,23 @@ class CpuBackend final : public Backend {
       float* yr = y.row<float>(r);
       for (int64_t c = 0; c < d; ++c) yr[c] = xr[c] * inv * w.ptr<float>()[c];
     }
+  }
+
+  void RmsNormMatMul(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                     const Tensor& y) override {
+    const Tensor h = Scratch(x.rows(), x.cols());
+    RmsNorm(x, norm_w, eps, h);
+    MatMul(h, w, Tensor(), y);
+  }
+
+  void RmsNormGateUp(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                     const Tensor& y) override {
+    VLA_CHECK(w.rows() == 2 * y.cols() && y.rows() == x.rows());
+    const Tensor h = Scratch(x.rows(), x.cols());
+    const Tensor gate_up = Scratch(x.rows(), w.rows());
+    RmsNorm(x, norm_w, eps, h);
+    MatMul(h, w, Tensor(), gate_up);
+    SiluMul(gate_up.ColSlice(0, y.cols()), gate_up.ColSlice(y.cols(), w.rows()), y);
   }
 
   void Gelu(const Tensor& x) override {
@@ -290,6 +326,12 @@ class CpuBackend final : public Backend {
               v_new.rows() == q.rows() && out.rows() == q.rows());
     AttentionShape causal = s;
     causal.causal = true;
+    if (s.rope_theta > 0) {
+      std::vector<int32_t> positions;
+      for (const DecodeSession& ds : sessions) positions.push_back(ds.position);
+      Rope(q, positions, s.head_dim, s.rope_theta);
+      Rope(k_new, positions, s.head_dim, s.rope_theta);
+    }
     for (size_t b = 0; b < sessions.size(); ++b) {
       const DecodeSession& ds = sessions[b];
       const int64_t p = ds.position, r = static_cast<int64_t>(b);
@@ -358,6 +400,7 @@ class CpuBackend final : public Backend {
   }
 
   absl::StatusOr<std::vector<int32_t>> ArgmaxRows(const Tensor& x, bool round_bf16) override {
+    RETURN_IF_ERROR(InjectedState());
     std::vector<int32_t> out(x.rows());
     for (int64_t r = 0; r < x.rows(); ++r) {
       const float* xr = x.row<float>(r);
@@ -376,6 +419,18 @@ class CpuBackend final : public Backend {
   }
 
  private:
+  // What InjectFault(kDeviceLost) left: every reporting call fails from then on.
+  absl::Status InjectedState() const {
+    return device_lost_ ? DeviceLostError("injected fault on cpu") : absl::OkStatus();
+  }
+
+  // A temporary of the fused ops (host memory: a failure is the process running out of memory).
+  Tensor Scratch(int64_t rows, int64_t cols) {
+    absl::StatusOr<Tensor> t = Alloc(rows, cols);
+    VLA_CHECK(t.ok());
+    return *std::move(t);
+  }
+
   // Softmax probabilities of query row i, head h over the first visible keys; returns the
   // number of key rows covered (entries past it and masked ones are 0).
   static int64_t KeyScores(const Tensor& q, int64_t i, int h, std::span<const int32_t> q_pos,
@@ -406,6 +461,9 @@ class CpuBackend final : public Backend {
     for (int64_t j = nk; j < k.rows(); ++j) p[j] = 0.0f;
     return nk;
   }
+
+  bool device_lost_ = false;  // InjectFault(kDeviceLost)
+  bool inject_oom_ = false;   // InjectFault(kOutOfMemory): the next Alloc fails
 };
 
 }  // namespace

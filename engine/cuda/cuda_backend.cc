@@ -6,21 +6,23 @@
 // - Host spans (ids, positions, masks) and f32 uploads go through a pinned staging ring and an
 //   async copy on the stream, so ops stay asynchronous; the ring waits for the stream only when
 //   it wraps.
-// - GEMMs with M <= 8 (decode) run on our skinny kernel (kernels_gemv.cu); the others on
-//   cuBLASLt (bias fused as an epilogue), with one cached descriptor set and heuristic
-//   algorithm per shape/stride/alignment.
+// - GEMMs with M <= 8 (decode) run on our skinny kernel (kernels_gemv.cu), RMSNorm and SiLU·mul
+//   fused into it where the op asks; the others on cuBLASLt (bias fused as an epilogue) through
+//   cuda::GemmPlanner (gemm_planner.h: one plan per problem, algorithms measured per class).
+// - Attention on tensor cores (kernels_attention_mma.cu) where the shape allows, else the tiled
+//   or per-row kernels; decode attention split over keys (flash-decoding), RoPE and the KV write
+//   in one kernel before it.
 // - Graph scopes (BeginGraph/EndGraph) record, capture and replay CUDA graphs through
 //   cuda::GraphScopes (graph_scopes.h): inside a replayed scope the ops only stage their host
 //   arrays and take their memory from the graph's arena; nothing is launched until EndGraph.
 // - Op-level CUDA errors are kept (the first one) and returned by the next Synchronize,
-//   Download, Alloc or ArgmaxRows, with the op's name, file and line.
+//   Download, Alloc or ArgmaxRows, with the op's name, file and line, then forgotten, unless the
+//   error is sticky (the device is lost: DeviceLostError), which every later call returns.
 #include <cublasLt.h>
 #include <cuda_runtime.h>
 
 #include <algorithm>
 #include <cstring>
-#include <map>
-#include <tuple>
 #include <vector>
 
 #include "absl/status/status.h"
@@ -29,17 +31,45 @@
 #include "engine/core/check.h"
 #include "engine/core/status_macros.h"
 #include "engine/cuda/device_context.h"
+#include "engine/cuda/gemm_planner.h"
 #include "engine/cuda/graph_scopes.h"
 #include "engine/cuda/kernels.h"
 
 namespace vla {
 namespace {
 
+// Errors after which the CUDA context can run nothing more: every later call returns them too
+// (the runtime's "sticky" errors). The process must be restarted.
+bool IsSticky(cudaError_t e) {
+  switch (e) {
+    case cudaErrorIllegalAddress:
+    case cudaErrorLaunchFailure:
+    case cudaErrorHardwareStackError:
+    case cudaErrorIllegalInstruction:
+    case cudaErrorMisalignedAddress:
+    case cudaErrorInvalidAddressSpace:
+    case cudaErrorInvalidPc:
+    case cudaErrorAssert:
+    case cudaErrorLaunchTimeout:
+    case cudaErrorECCUncorrectable:
+    case cudaErrorNvlinkUncorrectable:
+    case cudaErrorContextIsDestroyed:
+      return true;
+    default:
+      return false;
+  }
+}
+
+// The status of CUDA error `e` from `what`: DeviceLostError when it is sticky, INTERNAL else.
+absl::Status CudaError(cudaError_t e, absl::string_view what) {
+  const std::string message =
+      absl::StrCat("CUDA error in ", what, ": ", cudaGetErrorName(e), ": ", cudaGetErrorString(e));
+  return IsSticky(e) ? DeviceLostError(message) : absl::InternalError(message);
+}
+
 absl::Status CudaStatus(cudaError_t e, const char* what, const char* file, int line) {
   if (e == cudaSuccess) return absl::OkStatus();
-  return absl::InternalError(absl::StrCat("CUDA error in ", what, " (", file, ":", line,
-                                          "): ", cudaGetErrorName(e), ": ",
-                                          cudaGetErrorString(e)));
+  return CudaError(e, absl::StrCat(what, " (", file, ":", line, ")"));
 }
 #define VLA_CUDA_STATUS(expr) CudaStatus((expr), #expr, __FILE__, __LINE__)
 
@@ -75,7 +105,7 @@ class CudaBackend final : public Backend {
     cudaSetDevice(ctx_->device);
     cudaStreamSynchronize(ctx_->stream);
     graphs_.reset();
-    for (auto& [key, plan] : plans_) plan.Destroy();
+    gemms_.reset();
     if (lt_ != nullptr) cublasLtDestroy(lt_);
     if (host_ring_ != nullptr) cudaFreeHost(host_ring_);
     if (dev_ring_ != nullptr) cudaFree(dev_ring_);
@@ -96,7 +126,7 @@ class CudaBackend final : public Backend {
 
   absl::StatusOr<Tensor> Alloc(int64_t rows, int64_t cols) override {
     if (rows < 0 || cols < 0) return absl::InvalidArgumentError("negative tensor size");
-    RETURN_IF_ERROR(deferred_);
+    RETURN_IF_ERROR(TakeDeferred());
     Enter();
     const size_t bytes = static_cast<size_t>(std::max<int64_t>(rows * cols, 1)) * 2;
     void* p = nullptr;
@@ -113,7 +143,9 @@ class CudaBackend final : public Backend {
         return Tensor(std::move(owner), p, DType::kBF16, Device::kCuda, rows, cols, cols);
       }
     }
-    cudaError_t e = cudaMallocAsync(&p, bytes, ctx_->stream);
+    cudaError_t e =
+        inject_oom_ ? cudaErrorMemoryAllocation : cudaMallocAsync(&p, bytes, ctx_->stream);
+    inject_oom_ = false;
     if (e != cudaSuccess) {
       cudaGetLastError();
       return absl::ResourceExhaustedError(absl::StrCat("cannot allocate ", bytes,
@@ -162,7 +194,7 @@ class CudaBackend final : public Backend {
       return absl::InvalidArgumentError("Upload: size mismatch");
     }
     RETURN_IF_ERROR(RefuseInScope("Upload"));
-    RETURN_IF_ERROR(deferred_);
+    RETURN_IF_ERROR(TakeDeferred());
     Enter();
     const size_t bytes = host.size() * 2;
     if (bytes == 0) return absl::OkStatus();
@@ -189,7 +221,7 @@ class CudaBackend final : public Backend {
       return absl::InvalidArgumentError("Download: size mismatch");
     }
     RETURN_IF_ERROR(RefuseInScope("Download"));
-    RETURN_IF_ERROR(deferred_);
+    RETURN_IF_ERROR(TakeDeferred());
     Enter();
     if (host.empty()) return absl::OkStatus();
     std::vector<uint16_t> h(host.size());
@@ -197,16 +229,17 @@ class CudaBackend final : public Backend {
                                                       src.stride() * 2, src.cols() * 2,
                                                       src.rows(), cudaMemcpyDeviceToHost,
                                                       ctx_->stream)));
-    RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream)));
+    RETURN_IF_ERROR(Kept(VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream))));
+    RETURN_IF_ERROR(TakeDeferred());
     for (size_t i = 0; i < h.size(); ++i) host[i] = Bf16ToF32(h[i]);
-    return deferred_;
+    return absl::OkStatus();
   }
 
   absl::Status Synchronize() override {
     RETURN_IF_ERROR(RefuseInScope("Synchronize"));
     Enter();
-    if (deferred_.ok()) deferred_ = VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream));
-    return deferred_;
+    if (deferred_.ok()) NoteStatus(VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream)));
+    return TakeDeferred();
   }
 
   void MatMul(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y) override {
@@ -235,6 +268,32 @@ class CudaBackend final : public Backend {
     Note(cuda::RmsNorm(x.data(), x.stride(), w.data(), eps, y.data(), y.stride(), x.rows(),
                        x.cols(), ctx_->stream),
          "RmsNorm");
+  }
+
+  void RmsNormMatMul(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                     const Tensor& y) override {
+    VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && y.cols() == w.rows() &&
+              norm_w.numel() == x.cols());
+    if (x.rows() == 0 || y.cols() == 0) return;
+    if (FusedGemv(x, norm_w, eps, w, y, /*silu_pair=*/false)) return;
+    Tensor h;
+    if (!AllocTemp(x.rows(), x.cols(), &h)) return;
+    RmsNorm(x, norm_w, eps, h);
+    Product(h, w, Tensor(), y, /*accumulate=*/false);
+  }
+
+  void RmsNormGateUp(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                     const Tensor& y) override {
+    const int64_t n = y.cols();
+    VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && w.rows() == 2 * n &&
+              norm_w.numel() == x.cols());
+    if (x.rows() == 0 || n == 0) return;
+    if (FusedGemv(x, norm_w, eps, w, y, /*silu_pair=*/true)) return;
+    Tensor h, gate_up;
+    if (!AllocTemp(x.rows(), x.cols(), &h) || !AllocTemp(x.rows(), 2 * n, &gate_up)) return;
+    RmsNorm(x, norm_w, eps, h);
+    Product(h, w, Tensor(), gate_up, /*accumulate=*/false);
+    SiluMul(gate_up.ColSlice(0, n), gate_up.ColSlice(n, 2 * n), y);
   }
 
   void Gelu(const Tensor& x) override {
@@ -332,7 +391,14 @@ class CudaBackend final : public Backend {
     a.v = v.data();
     a.sv = v.stride();
     if (!Launching()) return;
-    if (options_.tiled_attention && cuda::AttentionTiledSupports(a, out.data(), out.stride())) {
+    using Kernel = CudaAttentionKernel;
+    const Kernel chosen = options_.attention_kernel;
+    if (chosen == Kernel::kTensorCore && cuda::AttentionMmaSupports(a, out.data(), out.stride())) {
+      Note(cuda::AttentionMma(a, out.data(), out.stride(), ctx_->stream),
+           "Attention (tensor cores)");
+      return;
+    }
+    if (chosen != Kernel::kPerRow && cuda::AttentionTiledSupports(a, out.data(), out.stride())) {
       Note(cuda::AttentionTiled(a, out.data(), out.stride(), ctx_->stream), "Attention (tiled)");
       return;
     }
@@ -380,16 +446,16 @@ class CudaBackend final : public Backend {
           decode_partials_floats_) {
         splits = 1;
       }
-      Note(cuda::DecodeAttentionSplit(q.data(), q.stride(), k_new.data(), k_new.stride(),
-                                      v_new.data(), v_new.stride(), d, static_cast<int>(B),
-                                      s.num_heads, s.num_kv_heads, s.head_dim, s.scale, splits,
-                                      decode_partials_, out.data(), out.stride(), ctx_->stream),
+      Note(cuda::DecodeAttentionSplit(
+               q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(), v_new.stride(), d,
+               static_cast<int>(B), s.num_heads, s.num_kv_heads, s.head_dim, s.scale, s.rope_theta,
+               splits, decode_partials_, out.data(), out.stride(), ctx_->stream),
            "DecodeAttention (split over keys)");
       return;
     }
     Note(cuda::DecodeAttention(q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(),
-                               v_new.stride(), d, static_cast<int>(B), s.num_heads,
-                               s.num_kv_heads, s.head_dim, s.scale, out.data(), out.stride(),
+                               v_new.stride(), d, static_cast<int>(B), s.num_heads, s.num_kv_heads,
+                               s.head_dim, s.scale, s.rope_theta, out.data(), out.stride(),
                                ctx_->stream),
          "DecodeAttention");
   }
@@ -439,7 +505,7 @@ class CudaBackend final : public Backend {
   absl::StatusOr<std::vector<int32_t>> ArgmaxRows(const Tensor& x, bool round_bf16) override {
     // Activations are bf16 already, so `round_bf16` changes nothing here.
     RETURN_IF_ERROR(RefuseInScope("ArgmaxRows"));
-    RETURN_IF_ERROR(deferred_);
+    RETURN_IF_ERROR(TakeDeferred());
     Enter();
     std::vector<int32_t> out(x.rows());
     if (x.rows() == 0) return out;
@@ -448,8 +514,27 @@ class CudaBackend final : public Backend {
                                                      idx.ptr<int32_t>(), ctx_->stream)));
     RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMemcpyAsync(out.data(), idx.data(), out.size() * 4,
                                                     cudaMemcpyDeviceToHost, ctx_->stream)));
-    RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream)));
+    RETURN_IF_ERROR(Kept(VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream))));
+    RETURN_IF_ERROR(TakeDeferred());
     return out;
+  }
+
+  absl::Status InjectFault(InjectedFault fault) override {
+    Enter();
+    switch (fault) {
+      case InjectedFault::kOutOfMemory:
+        inject_oom_ = true;
+        return absl::OkStatus();
+      case InjectedFault::kDeviceLost:
+        RETURN_IF_ERROR(VLA_CUDA_STATUS(cuda::Trap(ctx_->stream)));
+        NoteStatus(VLA_CUDA_STATUS(cudaStreamSynchronize(ctx_->stream)));
+        if (!IsDeviceLost(deferred_)) {
+          return absl::InternalError(
+              absl::StrCat("a trapping kernel left ", name_, " usable: ", deferred_.ToString()));
+        }
+        return absl::OkStatus();
+    }
+    return absl::InvalidArgumentError("unknown fault");
   }
 
   bool BeginGraph(uint64_t key) override {
@@ -501,6 +586,7 @@ class CudaBackend final : public Backend {
     if (cublasLtCreate(&lt_) != CUBLAS_STATUS_SUCCESS) {
       return absl::InternalError("cublasLtCreate failed");
     }
+    gemms_ = std::make_unique<cuda::GemmPlanner>(lt_, workspace_, kWorkspaceBytes);
     graphs_ = std::make_unique<cuda::GraphScopes>(ctx_, options_.max_graphs);
     return absl::OkStatus();
   }
@@ -517,16 +603,25 @@ class CudaBackend final : public Backend {
     return absl::FailedPreconditionError(absl::StrCat(op, " inside a graph scope"));
   }
 
-  // Keeps the first error of an asynchronous op for the next Synchronize.
+  // Keeps the first error of an asynchronous op for the next Synchronize, Download, ArgmaxRows
+  // or Alloc, which returns it (and forgets it, unless the device is lost: that one stays).
   void Note(cudaError_t e, const char* op) {
-    if (e != cudaSuccess && deferred_.ok()) {
-      deferred_ = absl::InternalError(absl::StrCat("CUDA error in ", op, " on ", name_, ": ",
-                                                   cudaGetErrorName(e), ": ",
-                                                   cudaGetErrorString(e)));
-    }
+    if (e != cudaSuccess) NoteStatus(CudaError(e, absl::StrCat(op, " on ", name_)));
   }
   void NoteStatus(const absl::Status& s) {
-    if (!s.ok() && deferred_.ok()) deferred_ = s;
+    if (!s.ok() && (deferred_.ok() || (IsDeviceLost(s) && !IsDeviceLost(deferred_)))) {
+      deferred_ = s;
+    }
+  }
+  // `s`, also kept when it says the device is lost (so every later call fails too).
+  absl::Status Kept(absl::Status s) {
+    if (IsDeviceLost(s)) NoteStatus(s);
+    return s;
+  }
+  absl::Status TakeDeferred() {
+    absl::Status s = deferred_;
+    if (!IsDeviceLost(s)) deferred_ = absl::OkStatus();
+    return s;
   }
 
   // Space for `bytes` in the staging ring (256-byte aligned). Waits for the stream when the ring
@@ -624,101 +719,59 @@ class CudaBackend final : public Backend {
     Gemm(x, w, bias, y, accumulate);
   }
 
-  // One cuBLASLt problem: descriptors and the heuristic's algorithm, made once per key.
-  struct GemmPlan {
-    cublasLtMatmulDesc_t desc = nullptr;
-    cublasLtMatrixLayout_t a = nullptr, b = nullptr, c = nullptr;
-    cublasLtMatmulAlgo_t algo{};
-    bool ok = false;
-    void Destroy() {
-      if (a) cublasLtMatrixLayoutDestroy(a);
-      if (b) cublasLtMatrixLayoutDestroy(b);
-      if (c) cublasLtMatrixLayoutDestroy(c);
-      if (desc) cublasLtMatmulDescDestroy(desc);
+  // A temporary of a composed op; false (the failure kept for Synchronize) when none is left.
+  bool AllocTemp(int64_t rows, int64_t cols, Tensor* t) {
+    absl::StatusOr<Tensor> r = Alloc(rows, cols);
+    if (!r.ok()) {
+      NoteStatus(r.status());
+      return false;
     }
-  };
-  using GemmKey = std::tuple<int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, bool, int, int,
-                             int, int, bool>;
+    *t = *std::move(r);
+    return true;
+  }
 
-  // Row-major y[M,N] = x[M,K] w[N,K]ᵀ is column-major yᵀ[N,M] = op(A) B with A = w viewed as
-  // K x N (ld = w.stride) transposed, B = x viewed as K x M (ld = x.stride).
+  // RmsNormMatMul / RmsNormGateUp as one skinny kernel, where the options and the operands
+  // allow it (CudaBackendOptions::fused_gemv); false: the caller composes the op.
+  bool FusedGemv(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& y,
+                 bool silu_pair) {
+    if (!options_.fused_gemv || !options_.skinny_gemv || x.rows() > cuda::kMaxGemvRows ||
+        !norm_w.contiguous() || AlignmentOf(norm_w.data()) < 16 ||
+        !cuda::GemvSupports(x.data(), x.stride(), w.data(), w.stride(), x.rows(), x.cols())) {
+      return false;
+    }
+    Enter();
+    if (!Launching()) return true;
+    Note(cuda::GemvRmsNorm(x.data(), x.stride(), norm_w.data(), eps, w.data(), w.stride(), y.data(),
+                           y.stride(), x.rows(), y.cols(), x.cols(), silu_pair, ctx_->stream),
+         silu_pair ? "RmsNormGateUp (fused gemv)" : "RmsNormMatMul (fused gemv)");
+    return true;
+  }
+
+  // y = x wᵀ (+ bias) (+ y) on cuBLASLt (engine/cuda/gemm_planner.h); algorithms are measured
+  // only while the stream is not being captured into a graph.
   void Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, const Tensor& y,
             bool accumulate) {
-    const int64_t M = x.rows(), N = w.rows(), K = x.cols();
-    const bool has_bias = !bias.empty();
-    const GemmKey key{M, N, K, x.stride(), w.stride(), y.stride(), has_bias,
-                      AlignmentOf(w.data()), AlignmentOf(x.data()), AlignmentOf(y.data()),
-                      has_bias ? AlignmentOf(bias.data()) : 0, accumulate};
-    auto it = plans_.find(key);
-    if (it == plans_.end()) it = plans_.emplace(key, MakeGemmPlan(key)).first;
-    GemmPlan& p = it->second;
-    if (!p.ok) {
-      Note(cudaErrorNotSupported, "MatMul (no cuBLASLt algorithm for this shape)");
+    const cuda::GemmOperands o{.x = x.data(),
+                               .sx = x.stride(),
+                               .w = w.data(),
+                               .sw = w.stride(),
+                               .bias = bias.empty() ? nullptr : bias.data(),
+                               .y = y.data(),
+                               .sy = y.stride(),
+                               .M = x.rows(),
+                               .N = w.rows(),
+                               .K = x.cols(),
+                               .accumulate = accumulate};
+    cudaStreamCaptureStatus capture = cudaStreamCaptureStatusNone;
+    cudaStreamIsCapturing(ctx_->stream, &capture);
+    const bool may_measure =
+        options_.measure_gemm_algorithms && capture == cudaStreamCaptureStatusNone;
+    if (absl::Status s = gemms_->Prepare(o, ctx_->stream, may_measure); !s.ok()) {
+      NoteStatus(s);
       return;
     }
     if (!Launching()) return;
-    if (has_bias) {
-      const void* bp = bias.data();
-      cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &bp, sizeof(bp));
-    }
-    const float alpha = 1.f, beta = accumulate ? 1.f : 0.f;
-    const cublasStatus_t st =
-        cublasLtMatmul(lt_, p.desc, &alpha, w.data(), p.a, x.data(), p.b, &beta, y.data(), p.c,
-                       y.data(), p.c, &p.algo, workspace_, kWorkspaceBytes, ctx_->stream);
-    if (st != CUBLAS_STATUS_SUCCESS) {
-      NoteStatus(absl::InternalError(absl::StrCat("cublasLtMatmul failed (status ",
-                                                  static_cast<int>(st), ") for M=", M, " N=", N,
-                                                  " K=", K)));
-    }
-  }
-
-  GemmPlan MakeGemmPlan(const GemmKey& key) {
-    const auto [M, N, K, sx, sw, sy, has_bias, al_w, al_x, al_y, al_b, accumulate] = key;
-    GemmPlan p;
-    bool good = cublasLtMatmulDescCreate(&p.desc, CUBLAS_COMPUTE_32F, CUDA_R_32F) ==
-                CUBLAS_STATUS_SUCCESS;
-    const cublasOperation_t ta = CUBLAS_OP_T, tb = CUBLAS_OP_N;
-    good = good && cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_TRANSA, &ta,
-                                                  sizeof(ta)) == CUBLAS_STATUS_SUCCESS;
-    good = good && cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_TRANSB, &tb,
-                                                  sizeof(tb)) == CUBLAS_STATUS_SUCCESS;
-    if (has_bias) {
-      const cublasLtEpilogue_t epi = CUBLASLT_EPILOGUE_BIAS;
-      const cudaDataType_t bt = CUDA_R_16BF;
-      good = good && cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_EPILOGUE, &epi,
-                                                    sizeof(epi)) == CUBLAS_STATUS_SUCCESS;
-      good = good && cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_BIAS_DATA_TYPE,
-                                                    &bt, sizeof(bt)) == CUBLAS_STATUS_SUCCESS;
-    }
-    good = good && cublasLtMatrixLayoutCreate(&p.a, CUDA_R_16BF, K, N, sw) == CUBLAS_STATUS_SUCCESS;
-    good = good && cublasLtMatrixLayoutCreate(&p.b, CUDA_R_16BF, K, M, sx) == CUBLAS_STATUS_SUCCESS;
-    good = good && cublasLtMatrixLayoutCreate(&p.c, CUDA_R_16BF, N, M, sy) == CUBLAS_STATUS_SUCCESS;
-    cublasLtMatmulPreference_t pref = nullptr;
-    good = good && cublasLtMatmulPreferenceCreate(&pref) == CUBLAS_STATUS_SUCCESS;
-    if (good) {
-      const uint64_t ws = kWorkspaceBytes;
-      const uint32_t aw = al_w, ax = al_x, ay = al_y, ab = has_bias ? al_b : 256;
-      cublasLtMatmulPreferenceSetAttribute(pref, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, &ws,
-                                           sizeof(ws));
-      cublasLtMatmulPreferenceSetAttribute(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_A_BYTES, &aw,
-                                           sizeof(aw));
-      cublasLtMatmulPreferenceSetAttribute(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_B_BYTES, &ax,
-                                           sizeof(ax));
-      cublasLtMatmulPreferenceSetAttribute(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES, &ay,
-                                           sizeof(ay));
-      cublasLtMatmulPreferenceSetAttribute(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES, &ay,
-                                           sizeof(ay));
-      (void)ab;
-      cublasLtMatmulHeuristicResult_t result{};
-      int found = 0;
-      good = cublasLtMatmulAlgoGetHeuristic(lt_, p.desc, p.a, p.b, p.c, p.c, pref, 1, &result,
-                                            &found) == CUBLAS_STATUS_SUCCESS &&
-             found > 0;
-      if (good) p.algo = result.algo;
-    }
-    if (pref) cublasLtMatmulPreferenceDestroy(pref);
-    p.ok = good;
-    return p;
+    NoteStatus(gemms_->Launch(o, ctx_->stream));
   }
 
   std::shared_ptr<DeviceContext> ctx_;
@@ -742,9 +795,10 @@ class CudaBackend final : public Backend {
   static constexpr int kRecent = 4;
   StagedArray recent_[kRecent];
   int recent_next_ = 0;
-  std::map<GemmKey, GemmPlan> plans_;
+  std::unique_ptr<cuda::GemmPlanner> gemms_;
   std::unique_ptr<cuda::GraphScopes> graphs_;
   absl::Status deferred_;
+  bool inject_oom_ = false;  // InjectFault(kOutOfMemory): the next Alloc fails
 };
 
 }  // namespace

@@ -14,6 +14,10 @@
 
 namespace vla::cuda {
 
+// A kernel that traps: the device is left with a sticky error, as after a real fault
+// (Backend::InjectFault).
+cudaError_t Trap(cudaStream_t stream);
+
 cudaError_t RandomFill(void* dst, int64_t n, float center, float half_width, uint64_t seed,
                        cudaStream_t stream);
 
@@ -53,6 +57,13 @@ bool GemvSupports(const void* x, int64_t sx, const void* w, int64_t sw, int64_t 
 cudaError_t Gemv(const void* x, int64_t sx, const void* w, int64_t sw, const void* bias, void* y,
                  int64_t sy, int64_t M, int64_t N, int64_t K, bool accumulate,
                  cudaStream_t stream);
+// The skinny GEMM with a Llama layer's RMSNorm in its prologue: y[M, N] = RmsNorm(x, norm_w,
+// eps) · w[0:N]ᵀ (x [M, K], norm_w [K], 16-byte aligned). With `silu_pair`, w holds 2N rows
+// ([gate; up] stacked) and y = silu(RmsNorm(x)·w[0:N]ᵀ) * (RmsNorm(x)·w[N:2N]ᵀ). f32 throughout,
+// one rounding to bf16 on store. Same GemvSupports condition.
+cudaError_t GemvRmsNorm(const void* x, int64_t sx, const void* norm_w, float eps, const void* w,
+                        int64_t sw, void* y, int64_t sy, int64_t M, int64_t N, int64_t K,
+                        bool silu_pair, cudaStream_t stream);
 
 struct AttentionArgs {
   const void* q = nullptr;
@@ -77,6 +88,13 @@ cudaError_t Attention(const AttentionArgs& a, void* out, int64_t so, cudaStream_
 // Attention.
 bool AttentionTiledSupports(const AttentionArgs& a, const void* out, int64_t so);
 cudaError_t AttentionTiled(const AttentionArgs& a, void* out, int64_t so, cudaStream_t stream);
+// The same attention on tensor cores (kernels_attention_mma.cu: mma.sync bf16, FlashAttention-2
+// tiling, probabilities rounded to bf16 before P·V). AttentionMmaSupports: head_dim a multiple of
+// 8 up to kMaxMmaHeadDim, q/k/v 16-byte aligned with row strides multiples of 8 elements, out
+// 4-byte aligned with an even stride; otherwise the caller uses another kernel.
+inline constexpr int kMaxMmaHeadDim = 128;
+bool AttentionMmaSupports(const AttentionArgs& a, const void* out, int64_t so);
+cudaError_t AttentionMma(const AttentionArgs& a, void* out, int64_t so, cudaStream_t stream);
 // One decode step of several sessions, each with its own cache (device pointers).
 struct DecodeSlot {
   void* k = nullptr;  // cache rows [capacity, Hkv*hd], stride sk
@@ -87,13 +105,14 @@ struct DecodeSlot {
 };
 // For each session b < num_sessions: writes k_new/v_new row b at row slots[b].position of its
 // caches, then out row b = causal attention of q row b over cache rows [0, position] (masked).
+// rope_theta > 0 first rotates q and k_new row b in place (as Rope, at slots[b].position).
 // `slots` is a device array [num_sessions] (staged by the backend, so a captured graph reads
 // the current pass's slots). Rows of one session (a multi-token pass) are all written before any
 // is attended.
-cudaError_t DecodeAttention(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
-                            const void* v_new, int64_t sv_new, const DecodeSlot* slots,
-                            int num_sessions, int num_heads, int num_kv_heads, int head_dim,
-                            float scale, void* out, int64_t so, cudaStream_t stream);
+cudaError_t DecodeAttention(void* q, int64_t sq, void* k_new, int64_t sk_new, const void* v_new,
+                            int64_t sv_new, const DecodeSlot* slots, int num_sessions,
+                            int num_heads, int num_kv_heads, int head_dim, float scale,
+                            float rope_theta, void* out, int64_t so, cudaStream_t stream);
 // DecodeAttention split over keys (flash-decoding): each (row, head) is `splits` blocks over
 // consecutive key ranges, merged by a second kernel through `partials` (device f32, at least
 // DecodeAttentionPartialFloats(...) of them; unused and may be null when splits == 1). Same
@@ -103,11 +122,11 @@ inline constexpr int kMaxDecodeSplits = 16;
 // Splits that give ≈ 2 blocks per SM: ⌈2·sm_count / (rows·heads)⌉ in [1, kMaxDecodeSplits].
 int DecodeAttentionSplits(int rows, int num_heads, int sm_count);
 int64_t DecodeAttentionPartialFloats(int rows, int num_heads, int head_dim, int splits);
-cudaError_t DecodeAttentionSplit(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
+cudaError_t DecodeAttentionSplit(void* q, int64_t sq, void* k_new, int64_t sk_new,
                                  const void* v_new, int64_t sv_new, const DecodeSlot* slots,
                                  int num_sessions, int num_heads, int num_kv_heads, int head_dim,
-                                 float scale, int splits, float* partials, void* out, int64_t so,
-                                 cudaStream_t stream);
+                                 float scale, float rope_theta, int splits, float* partials,
+                                 void* out, int64_t so, cudaStream_t stream);
 // probs [num_q * H, num_k] (stride sp): row i*H + h = the softmax of query i, head h; masked and
 // causally hidden keys get 0.
 cudaError_t AttentionProbs(const AttentionArgs& a, void* probs, int64_t sp, cudaStream_t stream);

@@ -105,15 +105,34 @@ __global__ void __launch_bounds__(kWarps * 32) AttentionKernel(AttentionArgs a, 
             a.scale, out + i * so + h * hd);
 }
 
-// Writes session b's new K/V row at its position (grid: sessions).
-__global__ void DecodeWriteKernel(const bf16* k_new, int64_t sk_new, const bf16* v_new,
-                                  int64_t sv_new, const DecodeSlot* __restrict__ slots,
-                                  int64_t cols) {
+// Session b's new row (grid: sessions): with rope_theta > 0 its q and k heads are first rotated
+// in place (rotate-half RoPE at the position, the same f32 formula as the Rope kernel), then the
+// K/V row is written at the position of the session's caches.
+__global__ void DecodeWriteKernel(bf16* q, int64_t sq, bf16* k_new, int64_t sk_new,
+                                  const bf16* v_new, int64_t sv_new,
+                                  const DecodeSlot* __restrict__ slots, int num_heads,
+                                  int num_kv_heads, int hd, float rope_theta) {
   const DecodeSlot s = slots[blockIdx.x];
-  const bf16* kn = k_new + blockIdx.x * sk_new;
+  bf16* qr = q + blockIdx.x * sq;
+  bf16* kn = k_new + blockIdx.x * sk_new;
   const bf16* vn = v_new + blockIdx.x * sv_new;
+  if (rope_theta > 0.f) {
+    const int half = hd / 2;
+    for (int i = threadIdx.x; i < (num_heads + num_kv_heads) * half; i += blockDim.x) {
+      const int head = i / half, j = i % half;
+      bf16* x = head < num_heads ? qr + head * hd : kn + (head - num_heads) * hd;
+      const float inv_freq = 1.0f / powf(rope_theta, static_cast<float>(2 * j) / hd);
+      const float f = static_cast<float>(s.position) * inv_freq;
+      const float c = cosf(f), sn = sinf(f);
+      const float a = __bfloat162float(x[j]), b = __bfloat162float(x[j + half]);
+      x[j] = __float2bfloat16_rn(a * c - b * sn);
+      x[j + half] = __float2bfloat16_rn(b * c + a * sn);
+    }
+    __syncthreads();  // the rotated k row is read below by other threads
+  }
   bf16* kd = static_cast<bf16*>(s.k) + s.position * s.sk;
   bf16* vd = static_cast<bf16*>(s.v) + s.position * s.sv;
+  const int64_t cols = int64_t{num_kv_heads} * hd;
   for (int64_t c = threadIdx.x; c < cols; c += blockDim.x) {
     kd[c] = kn[c];
     vd[c] = vn[c];
@@ -590,19 +609,19 @@ cudaError_t AttentionTiled(const AttentionArgs& a, void* out, int64_t so, cudaSt
   return cudaGetLastError();
 }
 
-cudaError_t DecodeAttention(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
-                            const void* v_new, int64_t sv_new, const DecodeSlot* slots,
-                            int num_sessions, int num_heads, int num_kv_heads, int head_dim,
-                            float scale, void* out, int64_t so, cudaStream_t stream) {
+cudaError_t DecodeAttention(void* q, int64_t sq, void* k_new, int64_t sk_new, const void* v_new,
+                            int64_t sv_new, const DecodeSlot* slots, int num_sessions,
+                            int num_heads, int num_kv_heads, int head_dim, float scale,
+                            float rope_theta, void* out, int64_t so, cudaStream_t stream) {
   if (head_dim <= 0 || head_dim > kMaxHeadDim || num_kv_heads <= 0 ||
       num_heads % num_kv_heads != 0 || (num_sessions > 0 && slots == nullptr)) {
     return cudaErrorInvalidValue;
   }
   if (num_sessions > 0) {
     const unsigned b = static_cast<unsigned>(num_sessions);
-    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<const bf16*>(k_new), sk_new,
-                                             static_cast<const bf16*>(v_new), sv_new, slots,
-                                             int64_t{num_kv_heads} * head_dim);
+    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<bf16*>(q), sq, static_cast<bf16*>(k_new),
+                                             sk_new, static_cast<const bf16*>(v_new), sv_new, slots,
+                                             num_heads, num_kv_heads, head_dim, rope_theta);
     DecodeAttentionKernel<<<dim3(b, static_cast<unsigned>(num_heads)), kWarps * 32, 0, stream>>>(
         static_cast<const bf16*>(q), sq, slots, num_heads, num_kv_heads, head_dim, scale,
         static_cast<bf16*>(out), so);
@@ -621,11 +640,11 @@ int64_t DecodeAttentionPartialFloats(int rows, int num_heads, int head_dim, int 
   return splits <= 1 ? 0 : int64_t{rows} * num_heads * splits * (head_dim + 2);
 }
 
-cudaError_t DecodeAttentionSplit(const void* q, int64_t sq, const void* k_new, int64_t sk_new,
+cudaError_t DecodeAttentionSplit(void* q, int64_t sq, void* k_new, int64_t sk_new,
                                  const void* v_new, int64_t sv_new, const DecodeSlot* slots,
                                  int num_sessions, int num_heads, int num_kv_heads, int head_dim,
-                                 float scale, int splits, float* partials, void* out, int64_t so,
-                                 cudaStream_t stream) {
+                                 float scale, float rope_theta, int splits, float* partials,
+                                 void* out, int64_t so, cudaStream_t stream) {
   if (head_dim <= 0 || head_dim > kMaxHeadDim || head_dim % 2 != 0 || num_kv_heads <= 0 ||
       num_heads % num_kv_heads != 0 || (num_sessions > 0 && slots == nullptr) || splits < 1 ||
       splits > kMaxDecodeSplits || (splits > 1 && partials == nullptr)) {
@@ -633,9 +652,9 @@ cudaError_t DecodeAttentionSplit(const void* q, int64_t sq, const void* k_new, i
   }
   if (num_sessions > 0) {
     const unsigned b = static_cast<unsigned>(num_sessions);
-    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<const bf16*>(k_new), sk_new,
-                                             static_cast<const bf16*>(v_new), sv_new, slots,
-                                             int64_t{num_kv_heads} * head_dim);
+    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<bf16*>(q), sq, static_cast<bf16*>(k_new),
+                                             sk_new, static_cast<const bf16*>(v_new), sv_new, slots,
+                                             num_heads, num_kv_heads, head_dim, rope_theta);
     const dim3 grid(b, static_cast<unsigned>(num_heads), static_cast<unsigned>(splits));
     DecodeSplitKernel<<<grid, kSplitThreads, 0, stream>>>(
         static_cast<const bf16*>(q), sq, slots, num_heads, num_kv_heads, head_dim, scale, splits,

@@ -30,6 +30,8 @@ __global__ void RandomFillKernel(bf16* dst, int64_t n, float center, float half_
   }
 }
 
+__global__ void TrapKernel() { __trap(); }
+
 __global__ void GeluKernel(bf16* x, int64_t sx, int64_t rows, int64_t cols) {
   const int64_t n = rows * cols;
   for (int64_t i = blockIdx.x * int64_t{blockDim.x} + threadIdx.x; i < n;
@@ -181,6 +183,11 @@ cudaError_t ScatterRows(const void* src, int64_t ss, const int32_t* idx, void* d
     RowMoveKernel<<<static_cast<unsigned>(n), 128, 0, stream>>>(
         static_cast<const bf16*>(src), ss, idx, static_cast<bf16*>(dst), sd, cols, false);
   }
+  return cudaGetLastError();
+}
+
+cudaError_t Trap(cudaStream_t stream) {
+  TrapKernel<<<1, 1, 0, stream>>>();
   return cudaGetLastError();
 }
 

@@ -730,14 +730,26 @@ struct OpenVlaModel::Impl {
     return absl::OkStatus();
   }
 
+  // Logits of rows `rows` of x (every row, in order: no gather). The final norm is fused into
+  // the lm_head product unless a dump wants to see it.
   absl::StatusOr<Tensor> Logits(const Tensor& x, std::span<const int32_t> rows) {
     const auto& t = cfg.text;
-    ASSIGN_OR_RETURN(Tensor sel, Alloc(static_cast<int64_t>(rows.size()), t.hidden_size));
-    be->GatherRows(x, rows, sel);
+    bool identity = static_cast<int64_t>(rows.size()) == x.rows();
+    for (size_t r = 0; r < rows.size() && identity; ++r)
+      identity = rows[r] == static_cast<int32_t>(r);
+    Tensor sel = x;
+    if (!identity) {
+      ASSIGN_OR_RETURN(sel, Alloc(static_cast<int64_t>(rows.size()), t.hidden_size));
+      be->GatherRows(x, rows, sel);
+    }
+    ASSIGN_OR_RETURN(Tensor logits, Alloc(sel.rows(), t.vocab_size));
+    if (!dump) {
+      be->RmsNormMatMul(sel, final_norm, t.rms_norm_eps, lm_head, logits);
+      return logits;
+    }
     ASSIGN_OR_RETURN(Tensor normed, Alloc(sel.rows(), t.hidden_size));
     be->RmsNorm(sel, final_norm, t.rms_norm_eps, normed);
     Dump("llm.final_norm", normed);
-    ASSIGN_OR_RETURN(Tensor logits, Alloc(sel.rows(), t.vocab_size));
     be->MatMul(normed, lm_head, Tensor(), logits);
     return logits;
   }
@@ -813,21 +825,22 @@ struct OpenVlaModel::Impl {
     ASSIGN_OR_RETURN(Tensor x, Alloc(R, d));
     be->EmbedRows(embed, in.ids, x);
     const int64_t m = t.intermediate_size;
-    ASSIGN_OR_RETURN(Tensor h, Alloc(R, d));
     ASSIGN_OR_RETURN(Tensor qkv, Alloc(R, d + 2 * kvd));
     ASSIGN_OR_RETURN(Tensor attn, Alloc(R, d));
-    ASSIGN_OR_RETURN(Tensor gu, Alloc(R, 2 * m));
-    ASSIGN_OR_RETURN(Tensor g, Alloc(R, m));
+    ASSIGN_OR_RETURN(Tensor mlp, Alloc(R, m));
     const Tensor q = qkv.ColSlice(0, d), k = qkv.ColSlice(d, d + kvd),
                  v = qkv.ColSlice(d + kvd, d + 2 * kvd);
-    AttentionShape as{t.num_attention_heads, t.num_key_value_heads, t.head_dim(),
-                      1.0f / std::sqrt(static_cast<float>(t.head_dim())), true};
+    // DecodeAttention rotates Q and K (RoPE) itself.
+    AttentionShape as{t.num_attention_heads,
+                      t.num_key_value_heads,
+                      t.head_dim(),
+                      1.0f / std::sqrt(static_cast<float>(t.head_dim())),
+                      true,
+                      t.rope_theta};
     std::vector<DecodeSession> sessions(R);
     for (int l = 0; l < t.num_hidden_layers; ++l) {
       const LlamaLayer& ly = layers[l];
-      be->RmsNorm(x, ly.in_norm, t.rms_norm_eps, h);
-      be->MatMul(h, ly.wqkv, Tensor(), qkv);
-      be->Rope(qkv.ColSlice(0, d + kvd), in.pos, t.head_dim(), t.rope_theta);  // Q and K heads
+      be->RmsNormMatMul(x, ly.in_norm, t.rms_norm_eps, ly.wqkv, qkv);
       for (int64_t r = 0; r < R; ++r) {
         const DecodeItem& it = items[in.row_item[r]];
         const std::vector<uint8_t>& vis = in.visible[l][in.row_item[r]];
@@ -837,10 +850,8 @@ struct OpenVlaModel::Impl {
       }
       be->DecodeAttention(q, k, v, sessions, as, attn);
       be->MatMulAdd(attn, ly.wo, x);
-      be->RmsNorm(x, ly.post_norm, t.rms_norm_eps, h);
-      be->MatMul(h, ly.gate_up, Tensor(), gu);
-      be->SiluMul(gu.ColSlice(0, m), gu.ColSlice(m, 2 * m), g);
-      be->MatMulAdd(g, ly.down, x);
+      be->RmsNormGateUp(x, ly.post_norm, t.rms_norm_eps, ly.gate_up, mlp);
+      be->MatMulAdd(mlp, ly.down, x);
     }
     std::vector<int32_t> all(R);
     for (int64_t r = 0; r < R; ++r) all[r] = static_cast<int32_t>(r);

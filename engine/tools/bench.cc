@@ -96,12 +96,15 @@ ABSL_FLAG(int, hold_sessions, 0,
           "after the runs, allocate this many sessions' KV caches at once and report how many fit");
 ABSL_FLAG(bool, cuda_graphs, true,
           "capture the decode passes as CUDA graphs (false: every op launched; for comparison)");
-ABSL_FLAG(bool, cuda_split_decode_attention, false,
+ABSL_FLAG(bool, cuda_split_decode_attention, true,
           "decode attention split over keys across blocks (CudaBackendOptions::"
-          "split_decode_attention) instead of one block per (row, head)");
-ABSL_FLAG(bool, cuda_tiled_attention, false,
-          "prefill and tower attention through the tiled kernel (CudaBackendOptions::"
-          "tiled_attention) instead of one block per (query row, head)");
+          "split_decode_attention; false: one block per (row, head), for comparison)");
+ABSL_FLAG(std::string, cuda_attention, "tensor_core",
+          "kernel of the prefill and tower attention (CudaBackendOptions::attention_kernel): "
+          "tensor_core | tiled | per_row");
+ABSL_FLAG(bool, cuda_fused_gemv, true,
+          "decode RMSNorm + QKV and RMSNorm + gate/up + SiLU·mul as one skinny kernel each "
+          "(CudaBackendOptions::fused_gemv; false: the ops apart, for comparison)");
 ABSL_FLAG(bool, tiny, false, "the tiny model's shapes instead of OpenVLA-7B (CPU smoke runs)");
 ABSL_FLAG(std::string, json, "", "write the results as JSON to this path");
 ABSL_FLAG(uint64_t, seed, 1, "seed of the random weights");
@@ -781,7 +784,19 @@ int Main(int argc, char** argv) {
     CudaBackendOptions options;
     if (!absl::GetFlag(FLAGS_cuda_graphs)) options.max_graphs = 0;
     options.split_decode_attention = absl::GetFlag(FLAGS_cuda_split_decode_attention);
-    options.tiled_attention = absl::GetFlag(FLAGS_cuda_tiled_attention);
+    options.fused_gemv = absl::GetFlag(FLAGS_cuda_fused_gemv);
+    const std::string kernel = absl::GetFlag(FLAGS_cuda_attention);
+    if (kernel == "tensor_core") {
+      options.attention_kernel = CudaAttentionKernel::kTensorCore;
+    } else if (kernel == "tiled") {
+      options.attention_kernel = CudaAttentionKernel::kTiled;
+    } else if (kernel == "per_row") {
+      options.attention_kernel = CudaAttentionKernel::kPerRow;
+    } else {
+      std::cerr << "vla-bench: --cuda_attention=" << kernel
+                << ": expected tensor_core|tiled|per_row\n";
+      return 2;
+    }
     auto b = MakeCudaBackend(device_index, options);
     if (!b.ok()) {
       std::cerr << "vla-bench: " << b.status() << "\n";
@@ -853,17 +868,22 @@ int Main(int argc, char** argv) {
       {"cuda_graphs", device != "cpu" && absl::GetFlag(FLAGS_cuda_graphs)},
       {"cuda_split_decode_attention",
        device != "cpu" && absl::GetFlag(FLAGS_cuda_split_decode_attention)},
-      {"cuda_tiled_attention", device != "cpu" && absl::GetFlag(FLAGS_cuda_tiled_attention)},
+      {"cuda_attention", device != "cpu" ? absl::GetFlag(FLAGS_cuda_attention) : "-"},
+      {"cuda_fused_gemv", device != "cpu" && absl::GetFlag(FLAGS_cuda_fused_gemv)},
       {"card", card},
       {"model", absl::GetFlag(FLAGS_tiny) ? "tiny (engine/tools/lib/tiny_model.h), random weights"
                                           : "OpenVLA-7B shapes, random weights on the backend"},
       {"config",
        {{"dino", {{"embed_dim", cfg.dino.embed_dim}, {"blocks_run", cfg.dino.taken_block + 1}}},
-        {"siglip", {{"embed_dim", cfg.siglip.embed_dim}, {"blocks_run", cfg.siglip.taken_block + 1}}},
+        {"siglip",
+         {{"embed_dim", cfg.siglip.embed_dim}, {"blocks_run", cfg.siglip.taken_block + 1}}},
         {"llm",
-         {{"hidden", t.hidden_size}, {"layers", t.num_hidden_layers},
-          {"heads", t.num_attention_heads}, {"kv_heads", t.num_key_value_heads},
-          {"intermediate", t.intermediate_size}, {"vocab", t.vocab_size}}},
+         {{"hidden", t.hidden_size},
+          {"layers", t.num_hidden_layers},
+          {"heads", t.num_attention_heads},
+          {"kv_heads", t.num_key_value_heads},
+          {"intermediate", t.intermediate_size},
+          {"vocab", t.vocab_size}}},
         {"prompt_length", n},
         {"text_ids_incl_bos", ids.size()},
         {"action_tokens", openvla::kActionTokens}}},
@@ -882,9 +902,10 @@ int Main(int argc, char** argv) {
         {"sessions_in_card_memory_kv_only", std::floor(card_mem / kv_bytes)},
         {"sessions_in_card_memory_after_weights",
          std::max(0.0, std::floor((card_mem - costs.total_weight_bytes) / kv_bytes))},
-        {"note", "derived from the KV bytes per session (2 x layers x capacity x kv_dim x "
-                 "element size), not measured; 'after_weights' subtracts the weight bytes only "
-                 "(no activations, workspace or allocator overhead)"}}},
+        {"note",
+         "derived from the KV bytes per session (2 x layers x capacity x kv_dim x "
+         "element size), not measured; 'after_weights' subtracts the weight bytes only "
+         "(no activations, workspace or allocator overhead)"}}},
       {"ceilings",
        {{"copy_bytes_per_s", absl::GetFlag(FLAGS_copy_bandwidth)},
         {"gemm_flops_per_s", absl::GetFlag(FLAGS_gemm_rate)},

@@ -8,11 +8,13 @@
 //   (key_visible) whose K/V rows hold NaN (a dropped token's cache rows are never written, so
 //   on a GPU they hold whatever the allocation held), a peaky softmax, 0 query rows.
 // Tolerance kTolAttention = 1e-2 (op_test_util.h): f32 scores and softmax, probabilities
-// possibly rounded to bf16 before P·V, bf16 output. Every Attention case runs both CUDA kernels:
-// the per-row one and the tiled one (CudaBackendOptions::tiled_attention).
+// possibly rounded to bf16 before P·V, bf16 output. Every Attention case runs on each CUDA kernel
+// (CudaBackendOptions::attention_kernel: tensor cores, tiled, per row; a shape a kernel does not
+// support runs on the next one, as in the backend).
 #include <cmath>
 #include <limits>
 #include <numeric>
+#include <utility>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -137,14 +139,20 @@ class AttentionTest : public OpTest {
                   o.RowSlice(c.out_row, c.out_row + tq).ColSlice(c.out_col, c.out_col + h.qd));
       VLA_ASSERT_OK_AND_ASSIGN(*out, Fetch(b, o));
     };
-    ExpectCudaMatchesCpu(run, out_cols, kTolAttention, what);
-    // The tiled kernel (CudaBackendOptions::tiled_attention) on the same case.
-    VLA_ASSERT_OK_AND_ASSIGN(std::unique_ptr<Backend> tiled,
-                             MakeCudaBackend(0, CudaBackendOptions{.tiled_attention = true}));
-    std::vector<float> got, want;
-    ASSERT_NO_FATAL_FAILURE(run(*tiled, &got));
+    ExpectCudaMatchesCpu(run, out_cols, kTolAttention, what + ", default kernel");
+    std::vector<float> want;
     ASSERT_NO_FATAL_FAILURE(run(cpu(), &want));
-    EXPECT_TRUE(RelClose(got, want, out_cols, kTolAttention, what + ", tiled kernel"));
+    const std::pair<CudaAttentionKernel, const char*> kernels[] = {
+        {CudaAttentionKernel::kTensorCore, "tensor-core kernel"},
+        {CudaAttentionKernel::kTiled, "tiled kernel"},
+        {CudaAttentionKernel::kPerRow, "per-row kernel"}};
+    for (const auto& [kernel, name] : kernels) {
+      VLA_ASSERT_OK_AND_ASSIGN(std::unique_ptr<Backend> b,
+                               MakeCudaBackend(0, CudaBackendOptions{.attention_kernel = kernel}));
+      std::vector<float> got;
+      ASSERT_NO_FATAL_FAILURE(run(*b, &got));
+      EXPECT_TRUE(RelClose(got, want, out_cols, kTolAttention, what + ", " + name));
+    }
   }
 
   void CheckProbs(const AttnCase& c) {

@@ -8,7 +8,9 @@
 // (CudaBackendOptions::split_decode_attention: several blocks per head merged by a second kernel;
 // cases below cover one and many splits, splits with several tiles of keys, splits whose keys are
 // all masked or past the position, the scalar-load path (hd % 8 != 0) and an odd head_dim, which
-// falls back to the first kernel).
+// falls back to the first kernel). With AttentionShape::rope_theta the op rotates q and k_new
+// itself (RoPE at each row's position) before writing and attending: the caches then hold rotated
+// rows, rounded to bf16 on CUDA (kTolElementwise instead of exact).
 #include <cmath>
 #include <limits>
 #include <vector>
@@ -26,6 +28,7 @@ struct DecodeCase {
   int heads, kv_heads, head_dim;
   double masked = 0.0;     // per session: fraction of keys below the position hidden (0: empty)
   int64_t extra_rows = 5;  // cache capacity = position + 1 + extra_rows
+  float rope_theta = 0.0f;  // > 0: the op applies RoPE to q and k_new first
 };
 
 class DecodeAttentionTest : public OpTest {
@@ -34,9 +37,10 @@ class DecodeAttentionTest : public OpTest {
     const int64_t b = static_cast<int64_t>(c.positions.size());
     const int64_t qd = static_cast<int64_t>(c.heads) * c.head_dim;
     const int64_t kvd = static_cast<int64_t>(c.kv_heads) * c.head_dim, w = qd + 2 * kvd;
-    const std::string what = absl::StrCat(
-        "DecodeAttention B=", b, " H=", c.heads, " Hkv=", c.kv_heads, " hd=", c.head_dim,
-        " masked=", c.masked, "; bf16 tolerance 1e-2 (bf16 probabilities + bf16 output)");
+    const std::string what =
+        absl::StrCat("DecodeAttention B=", b, " H=", c.heads, " Hkv=", c.kv_heads,
+                     " hd=", c.head_dim, " masked=", c.masked, " rope_theta=", c.rope_theta,
+                     "; bf16 tolerance 1e-2 (bf16 probabilities + bf16 output)");
     SCOPED_TRACE(what);
     const std::vector<float> qkv = in().Uniform(b * w, -3.0f, 3.0f);
     std::vector<std::vector<float>> k_cache(b), v_cache(b);
@@ -68,8 +72,9 @@ class DecodeAttentionTest : public OpTest {
         sessions[s].key_visible = visible[s];
       }
       VLA_ASSERT_OK_AND_ASSIGN(Tensor o, Poisoned(be, b, qd));
-      const AttentionShape shape{c.heads, c.kv_heads, c.head_dim,
-                                 1.0f / std::sqrt(static_cast<float>(c.head_dim)), true};
+      const AttentionShape shape{c.heads,    c.kv_heads,
+                                 c.head_dim, 1.0f / std::sqrt(static_cast<float>(c.head_dim)),
+                                 true,       c.rope_theta};
       be.DecodeAttention(fused.ColSlice(0, qd), fused.ColSlice(qd, qd + kvd),
                          fused.ColSlice(qd + kvd, w), sessions, shape, o);
       VLA_ASSERT_OK_AND_ASSIGN(*out, Fetch(be, o));
@@ -95,8 +100,9 @@ class DecodeAttentionTest : public OpTest {
       EXPECT_TRUE(RelClose({got.data(), got.data() + out_end}, {want.data(), want.data() + out_end},
                            qd, kTolAttention, what + ", " + kernel + ": attention output"));
       EXPECT_TRUE(RelClose({got.data() + out_end, got.data() + got.size()},
-                           {want.data() + out_end, want.data() + want.size()}, kvd, kTolExact,
-                           what + ", " + kernel + ": caches after the write (exact)"));
+                           {want.data() + out_end, want.data() + want.size()}, kvd,
+                           c.rope_theta > 0 ? kTolElementwise : kTolExact,
+                           what + ", " + kernel + ": caches after the write"));
     }
   }
 };
@@ -126,6 +132,12 @@ TEST_F(DecodeAttentionTest, SplitOverKeysEdges) {
   Check({.positions = {700, 3}, .heads = 4, .kv_heads = 4, .head_dim = 64, .masked = 0.97});
   Check({.positions = {130, 9}, .heads = 3, .kv_heads = 3, .head_dim = 36, .masked = 0.3});
   Check({.positions = {50}, .heads = 2, .kv_heads = 2, .head_dim = 33});
+}
+TEST_F(DecodeAttentionTest, RopeRotatesQueriesAndKeysFirst) {
+  Check({.positions = {282}, .heads = 4, .kv_heads = 4, .head_dim = 32, .rope_theta = 10000.f});
+  Check({.positions = {5, 290, 0}, .heads = 8, .kv_heads = 2, .head_dim = 128, .masked = 0.3,
+         .rope_theta = 10000.f});
+  Check({.positions = {4000}, .heads = 2, .kv_heads = 1, .head_dim = 64, .rope_theta = 500.f});
 }
 // clang-format on
 
