@@ -102,6 +102,9 @@ ABSL_FLAG(bool, cuda_split_decode_attention, true,
 ABSL_FLAG(std::string, cuda_attention, "tensor_core",
           "kernel of the prefill and tower attention (CudaBackendOptions::attention_kernel): "
           "tensor_core | tiled | per_row");
+ABSL_FLAG(bool, cuda_measure_gemms, true,
+          "cuBLASLt algorithms measured per problem class (CudaBackendOptions::"
+          "measure_gemm_algorithms; false: the heuristic's first choice, for comparison)");
 ABSL_FLAG(bool, cuda_fused_gemv, true,
           "decode RMSNorm + QKV and RMSNorm + gate/up + SiLU·mul as one skinny kernel each "
           "(CudaBackendOptions::fused_gemv; false: the ops apart, for comparison)");
@@ -785,6 +788,7 @@ int Main(int argc, char** argv) {
     if (!absl::GetFlag(FLAGS_cuda_graphs)) options.max_graphs = 0;
     options.split_decode_attention = absl::GetFlag(FLAGS_cuda_split_decode_attention);
     options.fused_gemv = absl::GetFlag(FLAGS_cuda_fused_gemv);
+    options.measure_gemm_algorithms = absl::GetFlag(FLAGS_cuda_measure_gemms);
     const std::string kernel = absl::GetFlag(FLAGS_cuda_attention);
     if (kernel == "tensor_core") {
       options.attention_kernel = CudaAttentionKernel::kTensorCore;
@@ -870,6 +874,7 @@ int Main(int argc, char** argv) {
        device != "cpu" && absl::GetFlag(FLAGS_cuda_split_decode_attention)},
       {"cuda_attention", device != "cpu" ? absl::GetFlag(FLAGS_cuda_attention) : "-"},
       {"cuda_fused_gemv", device != "cpu" && absl::GetFlag(FLAGS_cuda_fused_gemv)},
+      {"cuda_measure_gemms", device != "cpu" && absl::GetFlag(FLAGS_cuda_measure_gemms)},
       {"card", card},
       {"model", absl::GetFlag(FLAGS_tiny) ? "tiny (engine/tools/lib/tiny_model.h), random weights"
                                           : "OpenVLA-7B shapes, random weights on the backend"},
