@@ -10,10 +10,10 @@
 #   ops     vla_ops_tests (CUDA against CPU, every op)
 #   golden  vla_golden_tests (the golden cases, on CUDA where the tests do so)
 #   bench   vla-bench --device=cuda at batch 1, 8, 16, 32, with and without reuse (InfoEntropy)
-#   bench_eager  the same at batch 1 and 8 without CUDA graphs (--cuda_graphs=false)
-#   bench_attention  batch 1, 8 and 32 with the second attention kernels: decode split over keys
-#                and tiled prefill/tower attention (--cuda_split_decode_attention
-#                --cuda_tiled_attention; off by default until the op tests pass on a GPU)
+#   ablation  greedy full-recompute passes with one kernel choice reverted at a time, and all of
+#             them reverted (the landed kernels of 3289a7a: per-row attention, one decode block per
+#             head, norms and SiLU.mul apart, cuBLASLt's heuristic), and without CUDA graphs: the
+#             baseline of every change, measured in the same run (bench.json "ablation")
 #   anchor  python3 tests/bench/torch_anchor.py (timm + transformers, dynamic and static cache)
 #   episode vla-server --device=cuda on the embedded tiny model + vla-client episode --json
 #   sanitizer  compute-sanitizer (memcheck) on vla_ops_tests, then on vla_golden_tests if time
@@ -23,7 +23,7 @@
 # long logs cut in the middle), env.txt, tests.json (every gtest binary's JSON report plus
 # counts), bench.json, torch_anchor.json, episode.json (the client's JSON lines).
 #
-# Environment knobs: BUDGET (default 540 s for the whole script), BENCH_STEPS (10),
+# Environment knobs: BUDGET (default 560 s for the whole script), BENCH_STEPS (10),
 # BENCH_BATCHES (1,8,16,32), BENCH_REUSE (none,infoentropy), ANCHOR_BATCHES (1,8,16,32),
 # SERVER_DEVICE (cuda; cpu for a dry run without a GPU),
 # SKIP (space-separated step names to skip, e.g. "anchor sanitizer").
@@ -32,7 +32,7 @@ ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT" || exit 2
 OUT=${OUT:-$ROOT/gpu-out}
 mkdir -p "$OUT"
-BUDGET=${BUDGET:-540}
+BUDGET=${BUDGET:-560}
 BENCH_STEPS=${BENCH_STEPS:-10}
 BENCH_BATCHES=${BENCH_BATCHES:-1,8,16,32}
 BENCH_REUSE=${BENCH_REUSE:-none,infoentropy}
@@ -229,16 +229,26 @@ for r in variant.get("runs", []):
           r.get("step_ms", {}).get("p50"))
 PY
 }
-# The same passes with every op launched (no CUDA graphs), batch 1 and 8: "eager_comparison".
-bench_eager() { bench_variant eager_comparison 1,8 --cuda_graphs=false; }
-# The second attention kernels, batch 1, 8 and 32: "attention_kernels_comparison".
-bench_attention() {
-  bench_variant attention_kernels_comparison 1,8,32 --cuda_split_decode_attention \
-    --cuda_tiled_attention
+# The kernel choices one at a time (each variant reverts one to the landed kernel) and all at once
+# ("landed_kernels"), merged into bench.json under "ablation".<key>.
+ablation() {
+  local variants=(
+    "landed_kernels:1,8,32:--cuda_attention=per_row --cuda_split_decode_attention=false --cuda_fused_gemv=false --cuda_measure_gemms=false"
+    "without_tensor_core_attention:1,8:--cuda_attention=tiled"
+    "without_split_decode_attention:1,8:--cuda_split_decode_attention=false"
+    "without_fused_gemv:1,8:--cuda_fused_gemv=false"
+    "without_measured_gemms:1,8:--cuda_measure_gemms=false"
+    "without_cuda_graphs:1,8:--cuda_graphs=false")
+  local v key batches flags rc=0
+  for v in "${variants[@]}"; do
+    key=${v%%:*}; batches=${v#*:}; batches=${batches%%:*}; flags=${v##*:}
+    # shellcheck disable=SC2086
+    bench_variant "ablation_$key" "$batches" $flags || rc=1
+  done
+  return $rc
 }
-export -f bench_variant bench_eager bench_attention
-run_step bench_eager 90 bench_eager
-run_step bench_attention 90 bench_attention
+export -f bench_variant ablation
+run_step ablation 150 ablation
 anchor() {  # anchor BUDGET_S: configurations not started within it are skipped
   PYTHONUNBUFFERED=1 python3 tests/bench/torch_anchor.py --json "$OUT/torch_anchor.json" \
     --batch "$ANCHOR_BATCHES" --modes dynamic,static --steps 5 --warmup 2 --static-warmup 3 \
@@ -308,13 +318,16 @@ if ((left > 20)) && [[ "$SKIP" != *" cpu_tests "* ]]; then
 else
   CPU_PID=""
 fi
-sanitize() {  # sanitize NAME BINARY
+sanitize() {  # sanitize NAME BINARY [gtest args]
   if [[ -z "$SANITIZER" ]]; then echo "compute-sanitizer not found"; return 1; fi
+  local name=$1 bin=$2
+  shift 2
   vrun "$SANITIZER" --tool memcheck --error-exitcode 99 --print-limit 100 --leak-check no \
-    "$BIN/$2" --gtest_output="json:$WORK/gtest/sanitizer_$1.json"
+    "$BIN/$bin" --gtest_output="json:$WORK/gtest/sanitizer_$name.json" "$@"
 }
 export -f sanitize
-run_step sanitizer_ops 150 sanitize ops vla_ops_tests
+# CudaFaultTest traps a kernel on purpose: memcheck would (rightly) report it.
+run_step sanitizer_ops 150 sanitize ops vla_ops_tests --gtest_filter=-CudaFaultTest.*
 run_step sanitizer_golden 120 sanitize golden vla_golden_tests
 if [[ -n "$CPU_PID" ]]; then
   wait "$CPU_PID"
@@ -358,13 +371,26 @@ def load(n):
         return None
 b = load("bench.json")
 if b:
-    print(f"vla-bench on {b.get('card')} ({b.get('backend')}):  reuse batch step_p50 floor x_floor actions/s reused")
+    stage = lambda r, k: (r.get("stages_ms", {}).get(k) or {}).get("p50", float("nan"))
+    print(f"vla-bench on {b.get('card')} ({b.get('backend')}):  reuse decode batch step_p50 floor x_floor actions/s reused")
     for r in b.get("runs", []):
         if "error" in r:
             print(f"  {r['reuse']} B={r['batch']}: ERROR {r['error'][:200]}")
             continue
-        print(f"  {r['reuse']:12} {r['batch']:3} {r['step_ms']['p50']:9.2f} {r['floor_ms']['step']:7.2f} "
-              f"{r['ratio_to_floor']:6.2f} {r['actions_per_s']:8.1f} {r['reused_visual_tokens_mean']:6.1f}")
+        print(f"  {r['reuse']:12} {r.get('decode', '-'):14} {r['batch']:3} {r['step_ms']['p50']:9.2f} "
+              f"{r['floor_ms']['step']:7.2f} {r['ratio_to_floor']:6.2f} {r['actions_per_s']:8.1f} "
+              f"{r['reused_visual_tokens_mean']:6.1f}  vision {stage(r, 'vision_and_projector'):6.2f} "
+              f"prefill {stage(r, 'prefill'):6.2f} decode {stage(r, 'decode_total'):6.2f} "
+              f"passes {r.get('decode_passes_per_step_mean', float('nan')):4.2f}")
+    stage = lambda r, k: (r.get("stages_ms", {}).get(k) or {}).get("p50", float("nan"))
+    for key in sorted(k for k in b if k.startswith("ablation_")):
+        for r in b[key].get("runs", []):
+            if "error" in r:
+                print(f"  {key} B={r.get('batch')}: ERROR {r['error'][:200]}")
+                continue
+            print(f"  {key[9:]:32} B={r['batch']:<3} step {r['step_ms']['p50']:8.2f}  vision "
+                  f"{stage(r, 'vision_and_projector'):6.2f}  prefill {stage(r, 'prefill'):6.2f}  "
+                  f"decode {stage(r, 'decode_total'):6.2f}")
     kv = b.get("kv", {})
     print(f"  KV {kv.get('bytes_per_session')} B/session; {kv.get('sessions_in_card_memory_after_weights')} sessions fit next to the weights in 80 GB (derived)")
 a = load("torch_anchor.json")
