@@ -36,6 +36,10 @@ if(VLA_BUILD_SERVER)
   find_program(GRPC_CPP_PLUGIN grpc_cpp_plugin REQUIRED)
   find_package(prometheus-cpp CONFIG REQUIRED)
   find_package(OpenSSL REQUIRED)  # server/auth.cc: PEM checks, token digests
+  # server/http: Boost.Beast/Asio (REST + WebSocket) and msgpack-cxx, both header-only
+  # (Debian libboost-dev, libmsgpack-cxx-dev).
+  find_package(Boost 1.74 REQUIRED CONFIG COMPONENTS headers)
+  find_package(msgpack CONFIG REQUIRED)  # target msgpackc-cxx
 endif()
 
 if(VLA_BUILD_TESTS)

@@ -21,6 +21,7 @@ PACKAGES=(
   prometheus  # promtool + a real Prometheus for tests/deploy (scrape, rules, config checks)
   python3 python3-yaml  # tests/deploy/test_deploy.py
   nginx  # deploy/nginx: the session-affinity gRPC proxy of tests/e2e/nginx_affinity_e2e_test.cc
+  libboost-dev libmsgpack-cxx-dev  # server/http: Boost.Beast/Asio (REST + WebSocket), msgpack-cxx
 )
 
 SUDO=""

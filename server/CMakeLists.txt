@@ -8,8 +8,10 @@ target_link_libraries(vla_server_lib
          prometheus-cpp::core OpenSSL::Crypto absl::status absl::statusor absl::strings)
 target_compile_options(vla_server_lib PRIVATE -Wall -Wextra -Wno-unused-parameter)
 
+add_subdirectory(http)
+
 add_executable(vla-server main.cc)
-target_link_libraries(vla-server PRIVATE vla_server_lib ${GRPCPP_REFLECTION_LIB}
+target_link_libraries(vla-server PRIVATE vla_server_lib vla_http_lib ${GRPCPP_REFLECTION_LIB}
                       absl::flags absl::flags_parse absl::flags_usage)
 target_compile_definitions(vla-server PRIVATE VLA_DEFAULT_MODEL_DIR="${VLA_DEFAULT_MODEL_DIR}")
 add_dependencies(vla-server vla_tiny_model)

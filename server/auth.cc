@@ -8,6 +8,7 @@
 #include <openssl/sha.h>
 #include <openssl/x509.h>
 
+#include <algorithm>
 #include <filesystem>
 #include <fstream>
 #include <set>
@@ -174,17 +175,23 @@ absl::StatusOr<std::string> Authenticator::IdentifyFrom(
   }
   if (authorization.empty()) {
     return absl::UnauthenticatedError(
-        "no bearer token: send the metadata \"authorization: Bearer TOKEN\"");
+        "no bearer token: send the metadata \"authorization: Bearer TOKEN\" (or \"Api-Key "
+        "TOKEN\")");
   }
   if (authorization.size() > 1) {
     return absl::UnauthenticatedError("more than one \"authorization\" metadata entry");
   }
   absl::string_view value = absl::StripAsciiWhitespace(authorization[0]);
-  constexpr absl::string_view kScheme = "bearer ";
-  if (!absl::StartsWithIgnoreCase(value, kScheme)) {
-    return absl::UnauthenticatedError("the \"authorization\" metadata is not \"Bearer TOKEN\"");
+  // "Api-Key": what openpi's WebsocketClientPolicy(api_key=...) sends.
+  constexpr absl::string_view kSchemes[] = {"bearer ", "api-key "};
+  const absl::string_view* scheme =
+      std::find_if(std::begin(kSchemes), std::end(kSchemes),
+                   [value](absl::string_view s) { return absl::StartsWithIgnoreCase(value, s); });
+  if (scheme == std::end(kSchemes)) {
+    return absl::UnauthenticatedError(
+        "the \"authorization\" metadata is neither \"Bearer TOKEN\" nor \"Api-Key TOKEN\"");
   }
-  value = absl::StripLeadingAsciiWhitespace(value.substr(kScheme.size()));
+  value = absl::StripLeadingAsciiWhitespace(value.substr(scheme->size()));
   const std::array<unsigned char, 32> digest = Sha256(value);
   // Every entry is compared, whatever matched: the time does not depend on which did.
   const Entry* match = nullptr;

@@ -54,8 +54,8 @@ class Authenticator {
   bool requires_token() const { return !entries_.empty(); }
 
   // `authorization`: the values of the call's "authorization" metadata (expected: exactly one,
-  // "Bearer TOKEN", scheme case-insensitive); `certificate_name`: the verified client
-  // certificate's CN or subject, "" when none. When tokens are required, a call without one,
+  // "Bearer TOKEN" or "Api-Key TOKEN", scheme case-insensitive); `certificate_name`: the
+  // verified client certificate's CN or subject, "" when none. When tokens are required, a call without one,
   // with several, or with an unknown one is UNAUTHENTICATED. The token is compared with every
   // known token in constant time (SHA-256 digests, CRYPTO_memcmp, no early exit).
   absl::StatusOr<std::string> IdentifyFrom(const std::vector<std::string>& authorization,

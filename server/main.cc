@@ -8,16 +8,19 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <thread>
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
 #include "engine/backend.h"
 #include "engine/core/program_usage.h"
 #include "engine/openvla/pipeline.h"
 #include "server/auth.h"
 #include "server/engine_worker.h"
+#include "server/http/server.h"
 #include "server/metrics.h"
 #include "server/policy_service.h"
 
@@ -57,7 +60,54 @@ ABSL_FLAG(std::string, auth_tokens_file, "",
           "bearer tokens, one \"IDENTITY TOKEN\" per line ('#' comments); every RPC must then "
           "send \"authorization: Bearer TOKEN\"");
 
+// REST /act + /healthz and openpi's WebSocket protocol (server/http/server.h), on the engine
+// worker of the gRPC port, with its limits, TLS files and tokens.
+ABSL_FLAG(std::string, http_listen, "",
+          "REST address HOST:PORT (OpenVLA deploy.py's POST /act, GET /healthz; e.g. "
+          "0.0.0.0:8000); empty: off. Either of --http_listen and --ws_listen serves both "
+          "protocols");
+ABSL_FLAG(std::string, ws_listen, "",
+          "openpi WebSocket address HOST:PORT (openpi-client's WebsocketClientPolicy; e.g. "
+          "0.0.0.0:8001); empty: off");
+ABSL_FLAG(std::string, ws_image_keys, "observation/image,image,observation/exterior_image_1_left",
+          "observation keys that may hold the camera image, looked up in this order");
+ABSL_FLAG(int, http_max_connections, 256,
+          "most open REST + WebSocket connections (past it: 503); idle ones close after "
+          "--session_ttl_seconds; bodies and messages are capped at --max_receive_message_bytes");
+ABSL_FLAG(int, http_threads, 2, "I/O threads of the REST + WebSocket ports");
+
 namespace {
+
+// The REST/WebSocket server of --http_listen / --ws_listen (null when both are empty);
+// `addresses` gets "http" and "ws" -> bound address.
+absl::StatusOr<std::unique_ptr<vla::server::http::HttpServer>> StartHttpServer(
+    vla::server::EngineWorker* worker, vla::server::Metrics* metrics,
+    const vla::server::ServiceOptions& service, const vla::server::TlsFiles& tls,
+    std::map<std::string, std::string>* addresses) {
+  const std::map<std::string, std::string> listen = {{"http", absl::GetFlag(FLAGS_http_listen)},
+                                                     {"ws", absl::GetFlag(FLAGS_ws_listen)}};
+  if (listen.at("http").empty() && listen.at("ws").empty()) return nullptr;
+  vla::server::http::TransportOptions o;
+  o.image_limits = service.image_limits;
+  o.image_keys = absl::StrSplit(absl::GetFlag(FLAGS_ws_image_keys), ',', absl::SkipEmpty());
+  o.max_message_bytes = absl::GetFlag(FLAGS_max_receive_message_bytes);
+  o.max_connections = absl::GetFlag(FLAGS_http_max_connections);
+  o.idle_timeout = worker->options().session_ttl;
+  o.threads = absl::GetFlag(FLAGS_http_threads);
+  o.model_name = service.model_name;
+  o.authenticator = service.authenticator;
+  o.tls = tls;
+  auto server = vla::server::http::HttpServer::Create(std::move(o), worker, metrics);
+  if (!server.ok()) return server.status();
+  for (const auto& [name, address] : listen) {
+    if (address.empty()) continue;
+    absl::StatusOr<std::string> bound = (*server)->Listen(address);
+    if (!bound.ok()) return bound.status();
+    (*addresses)[name] = *bound;
+  }
+  (*server)->Start();
+  return server;
+}
 
 std::atomic<bool> g_stop{false};
 void OnSignal(int) { g_stop = true; }
@@ -76,9 +126,9 @@ int main(int argc, char** argv) {
   std::signal(SIGTERM, OnSignal);
 
   // Security files are checked before the model loads, so that a bad one fails fast.
-  auto credentials = vla::server::MakeServerCredentials({absl::GetFlag(FLAGS_tls_cert),
-                                                         absl::GetFlag(FLAGS_tls_key),
-                                                         absl::GetFlag(FLAGS_tls_client_ca)});
+  const vla::server::TlsFiles tls_files{absl::GetFlag(FLAGS_tls_cert), absl::GetFlag(FLAGS_tls_key),
+                                        absl::GetFlag(FLAGS_tls_client_ca)};
+  auto credentials = vla::server::MakeServerCredentials(tls_files);
   if (!credentials.ok()) return Fail(credentials.status());
   vla::server::Authenticator authenticator;
   size_t num_tokens = 0;
@@ -155,17 +205,32 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "vla-server: warning: bearer tokens over plaintext gRPC (use --tls_cert "
                          "unless a TLS proxy or loopback carries the traffic)\n");
   }
+  std::map<std::string, std::string> http_addrs;
+  auto http = StartHttpServer(&worker, &metrics, sopts, tls_files, &http_addrs);
+  if (!http.ok()) return Fail(http.status());
+  for (const auto& [name, address] : http_addrs) {
+    std::fprintf(stderr, "vla-server: %s on %s (REST /act, /healthz, openpi WebSocket; %s)\n",
+                 name == "http" ? "--http_listen" : "--ws_listen", address.c_str(),
+                 tls ? "TLS" : "plaintext");
+  }
   const std::string ready = absl::GetFlag(FLAGS_ready_file);
   if (!ready.empty()) {
     const std::string tmp = ready + ".tmp";
-    std::ofstream(tmp) << "{\"grpc\": \"" << grpc_addr << "\", \"metrics\": \""
-                       << metrics.bound_address() << "\"}\n";
+    std::ofstream out(tmp);
+    out << "{\"grpc\": \"" << grpc_addr << "\", \"metrics\": \"" << metrics.bound_address() << "\"";
+    for (const auto& [name, address] : http_addrs) {
+      out << ", \"" << name << "\": \"" << address << "\"";
+    }
+    out << "}\n";
+    out.close();
     std::filesystem::rename(tmp, ready);
   }
   while (!g_stop) std::this_thread::sleep_for(std::chrono::milliseconds(100));
   std::fprintf(stderr, "vla-server: draining\n");
   server->GetHealthCheckService()->SetServingStatus(false);
+  if (*http) (*http)->SetServing(false);
   worker.Stop();  // queued jobs finish; new ones get UNAVAILABLE
+  if (*http) (*http)->Stop();  // after the worker: its callbacks post to the HTTP threads
   server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));
   return 0;
 }

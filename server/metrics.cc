@@ -61,7 +61,7 @@ Metrics::Metrics() : registry_(std::make_shared<prometheus::Registry>()) {
                                    .Register(*registry_);
   requests_total_ = &BuildCounter()
                          .Name("vla_requests_total")
-                         .Help("RPCs by method and status code")
+                         .Help("Requests by method, status code and transport")
                          .Register(*registry_);
   sessions_total_ = &BuildCounter()
                          .Name("vla_sessions_total")
@@ -184,8 +184,9 @@ void Metrics::ObserveDecode(const std::string& mode, int passes, int accepted) {
   draft_accepted_->Add({{"mode", mode}}, counts).Observe(accepted);
 }
 
-void Metrics::CountRequest(const std::string& rpc, const std::string& code) {
-  requests_total_->Add({{"rpc", rpc}, {"code", code}}).Increment();
+void Metrics::CountRequest(const std::string& rpc, const std::string& code,
+                           const std::string& transport) {
+  requests_total_->Add({{"rpc", rpc}, {"code", code}, {"transport", transport}}).Increment();
 }
 
 void Metrics::SessionEvent(const std::string& event) {

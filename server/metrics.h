@@ -1,5 +1,5 @@
 // Prometheus metrics of the server (design.md §5). Base units, `vla_` prefix, bounded labels
-// (policy, stage, rpc, code, event, state) — never a session id. Thread-safe.
+// (policy, stage, rpc, code, transport, event, state) — never a session id. Thread-safe.
 #pragma once
 
 #include <prometheus/counter.h>
@@ -37,7 +37,10 @@ class Metrics {
                    double full_prefill_flops);
   // One step's action decoding: decode passes run and draft tokens accepted, by decode mode.
   void ObserveDecode(const std::string& mode, int passes, int accepted);
-  void CountRequest(const std::string& rpc, const std::string& code);
+  // `transport`: grpc | http (REST /act) | websocket (openpi); server/http/server.h names the
+  // rpc values of the last two.
+  void CountRequest(const std::string& rpc, const std::string& code,
+                    const std::string& transport = "grpc");
   void SessionEvent(const std::string& event);  // started|ended|expired (no session is evicted)
   void SetSessionsActive(double n);
   void SetKvBytes(double used, double budget);

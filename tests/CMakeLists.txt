@@ -27,6 +27,7 @@ vla_add_gtest_dir(vla_ops_tests ops vla_engine)
 if(VLA_BUILD_SERVER)
   vla_add_gtest_dir(vla_server_tests server vla_server_lib vla_client_lib)
   vla_add_gtest_dir(vla_e2e_tests e2e vla_client_lib)
+  vla_add_gtest_dir(vla_http_tests server/http vla_http_lib vla_client_lib)
   add_subdirectory(deploy)  # deploy_tests: deploy/ against the staged server and a real Prometheus
   if(TARGET vla_e2e_tests)
     add_dependencies(vla_e2e_tests vla-server vla-client vla-loadgen vla_tiny_model)

@@ -5,9 +5,10 @@
 # turns a leak into a non-zero exit that the e2e tests check.
 #
 # Usage: tests/sanitize/run.sh asan|tsan [BUILD_DIR]   (default build-asan / build-tsan)
-#   asan: AddressSanitizer + LeakSanitizer + UBSan over every selection, unit, golden and server
-#         test but ReuseExactnessTest (bit-for-bit reuse against full recomputes: a third of the
-#         run's CPU alone, while its reuse paths also run in EngineWorkerTest's every-policy
+#   asan: AddressSanitizer + LeakSanitizer + UBSan over every selection, unit, golden, server and
+#         server/http (the REST and WebSocket codecs, request parsing, client episodes) test but
+#         ReuseExactnessTest (bit-for-bit reuse against full recomputes: a third of the run's CPU
+#         alone, while its reuse paths also run in EngineWorkerTest's every-policy
 #         episodes), and the e2e suites below. Its build also holds the fuzz targets
 #         (tests/fuzz/run.sh reuses it).
 #   tsan: ThreadSanitizer over the engine worker's threaded tests (EngineWorker*: the engine
@@ -38,9 +39,9 @@ E2E_SUITES='^(ServerE2eTest|HardeningE2eTest|SecurityE2eTest|SessionMetadataE2eT
 # runs: "LABEL_REGEX TEST_REGEX [EXCLUDE_REGEX]", one ctest each.
 case $mode in
   asan)
-    targets=(vla_selection_tests vla_unit_tests vla_golden_tests vla_server_tests vla_e2e_tests
-             vla_tiny_model)
-    runs=("vla_selection_tests|vla_unit_tests|vla_golden_tests|vla_server_tests . ^ReuseExactnessTest\\."
+    targets=(vla_selection_tests vla_unit_tests vla_golden_tests vla_server_tests vla_http_tests
+             vla_e2e_tests vla_tiny_model)
+    runs=("vla_selection_tests|vla_unit_tests|vla_golden_tests|vla_server_tests|vla_http_tests . ^ReuseExactnessTest\\."
           "vla_e2e_tests $E2E_SUITES")
     ;;
   tsan)
