@@ -6,7 +6,8 @@
 # regenerates the golden files into the build tree, checks that they are byte-identical to the
 # committed ones and runs the golden tests on the regenerated files too. Exits non-zero on any
 # failure. After ctest it also installs the Python client (clients/python/install.sh) and runs its
-# pytest tests against the built vla-server, and the sanitizer builds of the tests and the fuzz
+# pytest tests against the built vla-server, the transport tests (tests/transports: the real
+# openpi and deploy.py clients), and the sanitizer builds of the tests and the fuzz
 # targets (tests/sanitize/run.sh, tests/fuzz/run.sh). Every long step is bounded by timeout and
 # announced.
 #
@@ -87,6 +88,32 @@ python_client() {
   esac
 }
 python_client
+
+# --- REST /act and openpi's WebSocket with the clients robots run (tests/transports) -------------
+# openpi-client's WebsocketClientPolicy, requests + json-numpy (pinned: tests/transports/install.sh)
+# against the built vla-server. VLA_TRANSPORT_TESTS=auto (default) | require | off, as
+# VLA_PYTHON_CLIENT.
+transport_tests() {
+  local mode="${VLA_TRANSPORT_TESTS:-auto}" rc=0
+  if [[ "$mode" == off ]]; then
+    step "transport tests skipped (VLA_TRANSPORT_TESTS=off)"
+    return 0
+  fi
+  install_env tests/transports/install.sh 1200 "$mode" "the transport tests' environment" || rc=$?
+  [[ $rc -eq 2 ]] && return 0
+  [[ $rc -ne 0 ]] && return 1
+  local py="${VLA_TRANSPORTS_VENV:-$HOME/.cache/vla-transports-venv}/bin/python"
+  step "pytest tests/transports (vla-server from $BUILD_DIR)"
+  VLA_BUILD_DIR="$(cd "$BUILD_DIR" && pwd)" timeout 600 "$py" -m pytest -v -p no:cacheprovider \
+    tests/transports || rc=$?
+  case $rc in
+    0) ;;
+    5) echo "test.sh: pytest collected no transport tests"; return 1 ;;
+    124) echo "test.sh: the transport tests ran past 600 s"; return 1 ;;
+    *) echo "test.sh: the transport tests failed (pytest status $rc)"; return 1 ;;
+  esac
+}
+transport_tests
 
 # --- The golden reference, regenerated (tests/golden/README.md) --------------------------------
 golden_reference() {

@@ -63,16 +63,16 @@ tests:
     interval: 1m
     input_series:
       # a: 100 OK, 5 INTERNAL, 1 INVALID_ARGUMENT a minute -> 5/106 = 4.7 % server errors, 0.9 % client
-      - series: 'vla_requests_total{job="vla-server", instance="a:9464", rpc="Step", code="OK"}'
+      - series: 'vla_requests_total{job="vla-server", instance="a:9464", transport="grpc", rpc="Step", code="OK"}'
         values: '0+100x30'
-      - series: 'vla_requests_total{job="vla-server", instance="a:9464", rpc="Step", code="INTERNAL"}'
+      - series: 'vla_requests_total{job="vla-server", instance="a:9464", transport="grpc", rpc="Step", code="INTERNAL"}'
         values: '0+5x30'
-      - series: 'vla_requests_total{job="vla-server", instance="a:9464", rpc="Step", code="INVALID_ARGUMENT"}'
+      - series: 'vla_requests_total{job="vla-server", instance="a:9464", transport="grpc", rpc="Step", code="INVALID_ARGUMENT"}'
         values: '0+1x30'
       # b: 50 OK, 50 NOT_FOUND a minute -> 50 % client errors, no server errors
-      - series: 'vla_requests_total{job="vla-server", instance="b:9464", rpc="Step", code="OK"}'
+      - series: 'vla_requests_total{job="vla-server", instance="b:9464", transport="websocket", rpc="Infer", code="OK"}'
         values: '0+50x30'
-      - series: 'vla_requests_total{job="vla-server", instance="b:9464", rpc="Step", code="NOT_FOUND"}'
+      - series: 'vla_requests_total{job="vla-server", instance="b:9464", transport="websocket", rpc="Infer", code="NOT_FOUND"}'
         values: '0+50x30'
     alert_rule_test:
       - eval_time: 3m
