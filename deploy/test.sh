@@ -67,53 +67,38 @@ install_env() {
   fi
 }
 
-python_client() {
-  local mode="${VLA_PYTHON_CLIENT:-auto}" rc=0
+# venv_pytest MODE INSTALLER INSTALL_TIMEOUT_S VENV TESTS WHAT: makes the pinned venv VENV with
+# INSTALLER (install_env) and runs pytest on TESTS in it (at most 600 s) against the built
+# vla-server. MODE: auto | require | off, as install_env takes it. 0: passed or skipped.
+venv_pytest() {
+  local mode=$1 installer=$2 limit=$3 venv=$4 tests=$5 what=$6 rc=0
   if [[ "$mode" == off ]]; then
-    step "Python client tests skipped (VLA_PYTHON_CLIENT=off)"
+    step "$what skipped (off)"
     return 0
   fi
-  install_env clients/python/install.sh 900 "$mode" "the Python client environment" || rc=$?
+  install_env "$installer" "$limit" "$mode" "the environment of $what" || rc=$?
   [[ $rc -eq 2 ]] && return 0
   [[ $rc -ne 0 ]] && return 1
-  local py="${VLA_PY_CLIENT_VENV:-$HOME/.cache/vla-python-client-venv}/bin/python"
-  step "pytest clients/python/tests (vla-server from $BUILD_DIR)"
-  VLA_BUILD_DIR="$(cd "$BUILD_DIR" && pwd)" timeout 600 "$py" -m pytest -v -p no:cacheprovider \
-    clients/python/tests || rc=$?
+  step "pytest $tests (vla-server from $BUILD_DIR)"
+  VLA_BUILD_DIR="$(cd "$BUILD_DIR" && pwd)" timeout 600 "$venv/bin/python" -m pytest -v \
+    -p no:cacheprovider "$tests" || rc=$?
   case $rc in
     0) ;;
-    5) echo "test.sh: pytest collected no Python client tests"; return 1 ;;
-    124) echo "test.sh: the Python client tests ran past 600 s"; return 1 ;;
-    *) echo "test.sh: the Python client tests failed (pytest status $rc)"; return 1 ;;
+    5) echo "test.sh: pytest collected none of $what"; return 1 ;;
+    124) echo "test.sh: $what ran past 600 s"; return 1 ;;
+    *) echo "test.sh: $what failed (pytest status $rc)"; return 1 ;;
   esac
 }
-python_client
+venv_pytest "${VLA_PYTHON_CLIENT:-auto}" clients/python/install.sh 900 \
+  "${VLA_PY_CLIENT_VENV:-$HOME/.cache/vla-python-client-venv}" clients/python/tests \
+  "the Python client tests"
 
 # --- REST /act and openpi's WebSocket with the clients robots run (tests/transports) -------------
 # openpi-client's WebsocketClientPolicy, requests + json-numpy (pinned: tests/transports/install.sh)
-# against the built vla-server. VLA_TRANSPORT_TESTS=auto (default) | require | off, as
+# against the built vla-server (~3 min). VLA_TRANSPORT_TESTS=auto (default) | require | off, as
 # VLA_PYTHON_CLIENT.
-transport_tests() {
-  local mode="${VLA_TRANSPORT_TESTS:-auto}" rc=0
-  if [[ "$mode" == off ]]; then
-    step "transport tests skipped (VLA_TRANSPORT_TESTS=off)"
-    return 0
-  fi
-  install_env tests/transports/install.sh 1200 "$mode" "the transport tests' environment" || rc=$?
-  [[ $rc -eq 2 ]] && return 0
-  [[ $rc -ne 0 ]] && return 1
-  local py="${VLA_TRANSPORTS_VENV:-$HOME/.cache/vla-transports-venv}/bin/python"
-  step "pytest tests/transports (vla-server from $BUILD_DIR)"
-  VLA_BUILD_DIR="$(cd "$BUILD_DIR" && pwd)" timeout 600 "$py" -m pytest -v -p no:cacheprovider \
-    tests/transports || rc=$?
-  case $rc in
-    0) ;;
-    5) echo "test.sh: pytest collected no transport tests"; return 1 ;;
-    124) echo "test.sh: the transport tests ran past 600 s"; return 1 ;;
-    *) echo "test.sh: the transport tests failed (pytest status $rc)"; return 1 ;;
-  esac
-}
-transport_tests
+venv_pytest "${VLA_TRANSPORT_TESTS:-auto}" tests/transports/install.sh 1200 \
+  "${VLA_TRANSPORTS_VENV:-$HOME/.cache/vla-transports-venv}" tests/transports "the transport tests"
 
 # --- The golden reference, regenerated (tests/golden/README.md) --------------------------------
 golden_reference() {

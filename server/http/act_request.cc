@@ -115,35 +115,27 @@ std::string ErrorBody(const absl::Status& status) {
 }
 
 int HttpStatusOf(absl::StatusCode code) {
-  switch (code) {
-    case absl::StatusCode::kOk:
-      return 200;
-    case absl::StatusCode::kInvalidArgument:
-    case absl::StatusCode::kFailedPrecondition:
-    case absl::StatusCode::kOutOfRange:
-      return 400;
-    case absl::StatusCode::kUnauthenticated:
-      return 401;
-    case absl::StatusCode::kPermissionDenied:
-      return 403;
-    case absl::StatusCode::kNotFound:
-      return 404;
-    case absl::StatusCode::kAlreadyExists:
-    case absl::StatusCode::kAborted:
-      return 409;
-    case absl::StatusCode::kResourceExhausted:
-      return 429;
-    case absl::StatusCode::kCancelled:
-      return 499;
-    case absl::StatusCode::kUnimplemented:
-      return 501;
-    case absl::StatusCode::kUnavailable:
-      return 503;
-    case absl::StatusCode::kDeadlineExceeded:
-      return 504;
-    default:
-      return 500;  // kUnknown, kInternal, kDataLoss
+  using C = absl::StatusCode;
+  static constexpr std::pair<C, int> kStatus[] = {
+      {C::kOk, 200},
+      {C::kInvalidArgument, 400},
+      {C::kFailedPrecondition, 400},
+      {C::kOutOfRange, 400},
+      {C::kUnauthenticated, 401},
+      {C::kPermissionDenied, 403},
+      {C::kNotFound, 404},
+      {C::kAlreadyExists, 409},
+      {C::kAborted, 409},
+      {C::kResourceExhausted, 429},
+      {C::kCancelled, 499},
+      {C::kUnimplemented, 501},
+      {C::kUnavailable, 503},
+      {C::kDeadlineExceeded, 504},
+  };
+  for (const auto& [c, status] : kStatus) {
+    if (c == code) return status;
   }
+  return 500;  // kUnknown, kInternal, kDataLoss
 }
 
 }  // namespace vla::server::http

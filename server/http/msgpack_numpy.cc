@@ -51,27 +51,22 @@ const msgpack::object* FindKey(const msgpack::object& map, absl::string_view key
 }
 
 const char* TypeName(const msgpack::object& o) {
-  switch (o.type) {
-    case msgpack::type::NIL:
-      return "nil";
-    case msgpack::type::BOOLEAN:
-      return "bool";
-    case msgpack::type::POSITIVE_INTEGER:
-    case msgpack::type::NEGATIVE_INTEGER:
-      return "int";
-    case msgpack::type::FLOAT32:
-    case msgpack::type::FLOAT64:
-      return "float";
-    case msgpack::type::STR:
-      return "str";
-    case msgpack::type::BIN:
-      return "bin";
-    case msgpack::type::ARRAY:
-      return "array";
-    case msgpack::type::MAP:
-      return "map";
-    case msgpack::type::EXT:
-      return "ext";
+  using T = msgpack::type::object_type;
+  static constexpr std::pair<T, const char*> kNames[] = {
+      {T::NIL, "nil"},
+      {T::BOOLEAN, "bool"},
+      {T::POSITIVE_INTEGER, "int"},
+      {T::NEGATIVE_INTEGER, "int"},
+      {T::FLOAT32, "float"},
+      {T::FLOAT64, "float"},
+      {T::STR, "str"},
+      {T::BIN, "bin"},
+      {T::ARRAY, "array"},
+      {T::MAP, "map"},
+      {T::EXT, "ext"},
+  };
+  for (const auto& [type, name] : kNames) {
+    if (type == o.type) return name;
   }
   return "unknown";
 }

@@ -39,6 +39,46 @@ absl::StatusOr<openvla::RgbImage> ImageField(const msgpack::object& v, const std
       key, absl::StrCat("expected a uint8 [H, W, 3] array or JPEG/PNG bytes, got ", TypeName(v)));
 }
 
+// Writes a msgpack map with str keys into its own buffer: the top-level map's entries, and
+// nested maps (Map) whose entries follow. The entry counts given must match what is written.
+class MapWriter {
+ public:
+  explicit MapWriter(uint32_t entries) : pk_(&buf_) { pk_.pack_map(entries); }
+  // The packer, after `key`: the caller writes the value.
+  Packer& Key(absl::string_view key) {
+    PackStr(pk_, key);
+    return pk_;
+  }
+  MapWriter& Int(absl::string_view key, int64_t v) {
+    Key(key).pack_int64(v);
+    return *this;
+  }
+  MapWriter& Float(absl::string_view key, double v) {
+    Key(key);
+    PackFloat64(buf_, v);
+    return *this;
+  }
+  MapWriter& Str(absl::string_view key, absl::string_view v) {
+    PackStr(Key(key), v);
+    return *this;
+  }
+  MapWriter& Strs(absl::string_view key, const std::vector<std::string>& v) {
+    Key(key).pack_array(static_cast<uint32_t>(v.size()));
+    for (const std::string& s : v) PackStr(pk_, s);
+    return *this;
+  }
+  // Starts the map value of `key`; its `entries` entries are the next ones written.
+  MapWriter& Map(absl::string_view key, uint32_t entries) {
+    Key(key).pack_map(entries);
+    return *this;
+  }
+  std::string Done() const { return std::string(buf_.data(), buf_.size()); }
+
+ private:
+  msgpack::sbuffer buf_;
+  Packer pk_;
+};
+
 }  // namespace
 
 absl::StatusOr<Observation> ParseObservation(absl::string_view frame,
@@ -84,86 +124,44 @@ absl::StatusOr<Observation> ParseObservation(absl::string_view frame,
 }
 
 std::string PackMetadata(const ServerMetadata& m) {
-  msgpack::sbuffer buf;
-  Packer pk(&buf);
-  pk.pack_map(9);
-  PackStr(pk, "model");
-  PackStr(pk, m.model);
-  PackStr(pk, "server_version");
-  PackStr(pk, m.server_version);
-  PackStr(pk, "action_dim");
-  pk.pack_int(m.action_dim);
-  PackStr(pk, "action_horizon");
-  pk.pack_int(1);
-  PackStr(pk, "image_size");
-  pk.pack_int(m.image_size);
-  PackStr(pk, "unnorm_keys");
-  pk.pack_array(static_cast<uint32_t>(m.unnorm_keys.size()));
-  for (const std::string& k : m.unnorm_keys) PackStr(pk, k);
-  PackStr(pk, "default_policy");
-  PackStr(pk, m.default_policy);
-  PackStr(pk, "image_keys");
-  pk.pack_array(static_cast<uint32_t>(m.image_keys.size()));
-  for (const std::string& k : m.image_keys) PackStr(pk, k);
-  PackStr(pk, "session_ttl_seconds");
-  pk.pack_int64(m.session_ttl_seconds);
-  return std::string(buf.data(), buf.size());
+  MapWriter w(9);
+  w.Str("model", m.model).Str("server_version", m.server_version);
+  w.Int("action_dim", m.action_dim).Int("action_horizon", 1).Int("image_size", m.image_size);
+  w.Strs("unnorm_keys", m.unnorm_keys).Str("default_policy", m.default_policy);
+  w.Strs("image_keys", m.image_keys).Int("session_ttl_seconds", m.session_ttl_seconds);
+  return w.Done();
 }
 
 std::string PackStepReply(const StepReply& r) {
-  msgpack::sbuffer buf;
-  Packer pk(&buf);
-  pk.pack_map(6);
-  PackStr(pk, "actions");
-  PackNdArray(pk, Float32Array(std::vector<float>(r.action.begin(), r.action.end()), {1, 7}));
-  PackStr(pk, "tokens");
-  pk.pack_array(static_cast<uint32_t>(r.tokens.size()));
-  for (int t : r.tokens) pk.pack_int(t);
-  PackStr(pk, "timestep");
-  pk.pack_int(r.timestep);
-  PackStr(pk, "session_id");
-  PackStr(pk, r.session_id);
-  PackStr(pk, "reuse");
-  pk.pack_map(9);
-  PackStr(pk, "reused_tokens");
-  pk.pack_int(r.reused);
-  PackStr(pk, "recomputed_tokens");
-  pk.pack_int(r.recomputed);
-  PackStr(pk, "reuse_ratio");
-  PackFloat64(buf, r.reused / 256.0);
-  PackStr(pk, "important_tokens");
-  pk.pack_int(r.important);
-  PackStr(pk, "static_tokens");
-  pk.pack_int(r.static_count);
-  PackStr(pk, "prefill_flops");
-  PackFloat64(buf, r.prefill_flops);
-  PackStr(pk, "full_prefill_flops");
-  PackFloat64(buf, r.full_prefill_flops);
-  PackStr(pk, "decode_passes");
-  pk.pack_int(r.decode_passes);
-  PackStr(pk, "draft_tokens_accepted");
-  pk.pack_int(r.draft_accepted);
-  PackStr(pk, "server_timing");
+  MapWriter w(6);
+  PackNdArray(w.Key("actions"),
+              Float32Array(std::vector<float>(r.action.begin(), r.action.end()), {1, 7}));
+  Packer& tokens = w.Key("tokens");
+  tokens.pack_array(static_cast<uint32_t>(r.tokens.size()));
+  for (int t : r.tokens) tokens.pack_int(t);
+  w.Int("timestep", r.timestep).Str("session_id", r.session_id);
+  w.Map("reuse", 9)
+      .Int("reused_tokens", r.reused)
+      .Int("recomputed_tokens", r.recomputed)
+      .Float("reuse_ratio", r.reused / 256.0)
+      .Int("important_tokens", r.important)
+      .Int("static_tokens", r.static_count)
+      .Float("prefill_flops", r.prefill_flops)
+      .Float("full_prefill_flops", r.full_prefill_flops)
+      .Int("decode_passes", r.decode_passes)
+      .Int("draft_tokens_accepted", r.draft_accepted);
   const auto total = r.durations_ms.find("total");
-  pk.pack_map(static_cast<uint32_t>(r.durations_ms.size() + 1));
-  PackStr(pk, "infer_ms");
-  PackFloat64(buf, total == r.durations_ms.end() ? 0.0 : total->second);
-  for (const auto& [stage, ms] : r.durations_ms) {
-    PackStr(pk, absl::StrCat(stage, "_ms"));
-    PackFloat64(buf, ms);
-  }
-  return std::string(buf.data(), buf.size());
+  w.Map("server_timing", static_cast<uint32_t>(r.durations_ms.size() + 1));
+  w.Float("infer_ms", total == r.durations_ms.end() ? 0.0 : total->second);
+  for (const auto& [stage, ms] : r.durations_ms) w.Float(absl::StrCat(stage, "_ms"), ms);
+  return w.Done();
 }
 
 std::string PackResetReply(const std::string& ended_session_id) {
-  msgpack::sbuffer buf;
-  Packer pk(&buf);
-  pk.pack_map(2);
-  PackStr(pk, "reset");
-  pk.pack_true();
-  PackStr(pk, "ended_session_id");
-  PackStr(pk, ended_session_id);
-  return std::string(buf.data(), buf.size());
+  MapWriter w(2);
+  w.Key("reset").pack_true();
+  w.Str("ended_session_id", ended_session_id);
+  return w.Done();
 }
 
 }  // namespace vla::server::http

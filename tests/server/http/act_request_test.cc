@@ -6,6 +6,7 @@
 #include <gtest/gtest.h>
 
 #include <cstring>
+#include <map>
 
 #include "absl/strings/match.h"
 #include "nlohmann/json.hpp"
@@ -141,19 +142,29 @@ TEST(ErrorBodyTest, NamesTheCodeAndTheField) {
 }
 
 TEST(HttpStatusOfTest, MapsEveryCanonicalCode) {
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kOk), 200);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kInvalidArgument), 400);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kFailedPrecondition), 400);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kUnauthenticated), 401);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kPermissionDenied), 403);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kNotFound), 404);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kAborted), 409);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kResourceExhausted), 429);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kUnimplemented), 501);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kUnavailable), 503);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kDeadlineExceeded), 504);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kInternal), 500);
-  EXPECT_EQ(HttpStatusOf(absl::StatusCode::kDataLoss), 500);
+  using C = absl::StatusCode;
+  const std::map<C, int> want = {
+      {C::kOk, 200},
+      {C::kCancelled, 499},
+      {C::kUnknown, 500},
+      {C::kInvalidArgument, 400},
+      {C::kDeadlineExceeded, 504},
+      {C::kNotFound, 404},
+      {C::kAlreadyExists, 409},
+      {C::kPermissionDenied, 403},
+      {C::kResourceExhausted, 429},
+      {C::kFailedPrecondition, 400},
+      {C::kAborted, 409},
+      {C::kOutOfRange, 400},
+      {C::kUnimplemented, 501},
+      {C::kInternal, 500},
+      {C::kUnavailable, 503},
+      {C::kDataLoss, 500},
+      {C::kUnauthenticated, 401},
+  };
+  for (const auto& [code, status] : want) {
+    EXPECT_EQ(HttpStatusOf(code), status) << absl::StatusCodeToString(code);
+  }
 }
 
 }  // namespace

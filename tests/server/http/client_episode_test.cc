@@ -22,12 +22,10 @@ constexpr char kKey[] = "bridge_orig";
 class ClientEpisodeTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    openvla::PipelineOptions o;
-    o.model_dir = VLA_DEFAULT_MODEL_DIR;
-    o.kv_budget_bytes = 1LL << 30;
-    auto p = openvla::Pipeline::Create(o, MakeCpuBackend());
-    ASSERT_TRUE(p.ok()) << p.status() << " (build the vla_tiny_model target)";
-    worker_ = std::make_unique<EngineWorker>(WorkerOptions{}, std::move(*p), nullptr);
+    auto pipeline = openvla::Pipeline::Create(
+        {.model_dir = VLA_DEFAULT_MODEL_DIR, .kv_budget_bytes = 1LL << 30}, MakeCpuBackend());
+    ASSERT_TRUE(pipeline.ok()) << pipeline.status() << " (build the vla_tiny_model target)";
+    worker_ = std::make_unique<EngineWorker>(WorkerOptions{}, std::move(*pipeline), nullptr);
     worker_->Start();
   }
   void TearDown() override { worker_->Stop(); }
