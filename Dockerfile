@@ -6,6 +6,8 @@
 #   docker run --gpus all -p 50051:50051 -p 9464:9464 vla-server            # embedded tiny model
 #   docker run --gpus all -v /ckpt/openvla-7b:/models/openvla-7b:ro -p 50051:50051 -p 9464:9464 \
 #     vla-server --model=/models/openvla-7b
+#   docker run --gpus all -p 50051:50051 -p 8000:8000 -p 8001:8001 vla-server \
+#     --http_listen=0.0.0.0:8000 --ws_listen=0.0.0.0:8001   # + deploy.py's /act, openpi's WebSocket
 #
 # The build stage runs the scripts CI runs: deploy/install-deps.sh, deploy/build.sh (the configure
 # and build of deploy/test.sh) and deploy/docker/stage.sh (tests/deploy runs it on CI's build and

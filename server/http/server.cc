@@ -16,12 +16,14 @@
 #include <optional>
 #include <thread>
 
+#include "absl/strings/escaping.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "server/http/act_request.h"
 #include "server/http/act_sessions.h"
 #include "server/http/client_episode.h"
 #include "server/http/openpi_protocol.h"
+#include "vla/v1/request_parsing.h"
 
 namespace vla::server::http {
 namespace {
@@ -230,6 +232,7 @@ class WsConnection : public std::enable_shared_from_this<WsConnection<Stream>> {
     shared_->Record("websocket", rpc, s);
     episode_.End();
     out_ = s.ToString();
+    if (!vla::v1::IsValidUtf8(out_)) out_ = absl::CHexEscape(out_);  // a text frame is UTF-8
     ws_.text(true);
     ws_.async_write(net::buffer(out_), [self = this->shared_from_this()](beast::error_code ec,
                                                                          size_t) {
@@ -471,9 +474,11 @@ struct HttpServer::Impl {
         });
   }
 
+  // Destroyed in reverse: the io_context (with any handler still queued) before the TLS context
+  // its streams use and the Shared state its connections point to.
   Shared shared;
-  net::io_context ioc;
   std::unique_ptr<ssl::context> tls;
+  net::io_context ioc;
   std::vector<std::unique_ptr<tcp::acceptor>> acceptors;
   std::vector<std::thread> threads;
 };

@@ -158,3 +158,25 @@ def test_tls_and_tokens_from_the_grpc_flags(tls_server, monkeypatch):
     r = client.infer({"observation/image": frame(0), "prompt": PROMPT,
                       "unnorm_key": "bridge_orig"})
     assert r["actions"].shape == (1, 7)
+
+
+def test_client_certificates_with_tls_client_ca(tmp_path):
+    subprocess.run([str(REPO / "tests/e2e/make_test_pki.sh"), str(tmp_path)], check=True,
+                   capture_output=True, timeout=120)
+    s = Server([f"--tls_cert={tmp_path}/server.pem", f"--tls_key={tmp_path}/server.key",
+                f"--tls_client_ca={tmp_path}/ca.pem"])
+    try:
+        url = f"https://localhost:{s.addr['http'].rsplit(':', 1)[1]}/act"
+        body = {"image": frame(0), "instruction": PROMPT, "unnorm_key": "bridge_orig"}
+        cert = (f"{tmp_path}/client-a.pem", f"{tmp_path}/client-a.key")
+        r = requests.post(url, json=body, verify=f"{tmp_path}/ca.pem", cert=cert, timeout=60)
+        assert r.status_code == 200, r.text
+        # No client certificate, one of another CA: the handshake is refused (under TLS 1.3 the
+        # client may see it as a reset rather than an SSL error: ConnectionError covers both).
+        with pytest.raises(requests.exceptions.ConnectionError):
+            requests.post(url, json=body, verify=f"{tmp_path}/ca.pem", timeout=10)
+        rogue = (f"{tmp_path}/rogue.pem", f"{tmp_path}/rogue.key")
+        with pytest.raises(requests.exceptions.ConnectionError):
+            requests.post(url, json=body, verify=f"{tmp_path}/ca.pem", cert=rogue, timeout=10)
+    finally:
+        s.close()
