@@ -50,6 +50,25 @@ wait_for_other_builds() {
   done
 }
 
+# The machine's own apt sources (whatever mirror /etc/apt names) with source packages added, in
+# DIR/sources.list and DIR/sources.list.d: one-line "deb ..." entries gain a "deb-src ..." twin,
+# deb822 .sources files list deb-src beside deb in their Types.
+private_sources() {
+  local dir=$1 f
+  mkdir -p "$dir/sources.list.d"
+  rm -f "$dir/sources.list.d"/*
+  : >"$dir/sources.list"
+  for f in /etc/apt/sources.list /etc/apt/sources.list.d/*.list; do
+    [[ -f "$f" ]] || continue
+    sed -n 's/^[[:space:]]*deb[[:space:]]/deb-src /p' "$f" >>"$dir/sources.list"
+  done
+  for f in /etc/apt/sources.list.d/*.sources; do
+    [[ -f "$f" ]] || continue
+    sed 's/^Types:[[:space:]]*deb[[:space:]]*$/Types: deb deb-src/' "$f" \
+      >"$dir/sources.list.d/$(basename "$f")"
+  done
+}
+
 # --- 1. The minimal OpenCV ------------------------------------------------------------------
 # Debian's libopencv-imgcodecs406 pulls GDAL, GDCM, OpenEXR, ... and videoio pulls FFmpeg and
 # GStreamer: ~330 MB of shared libraries, far over the 64 MiB the GPU call can carry. The
@@ -66,8 +85,9 @@ build_opencv() {
   src=$(ls -d "$DEPS"/src/opencv-4.6.0 2>/dev/null || true)
   if [[ -z "$src" ]]; then
     say "fetching Debian's opencv source package (apt-get source, private lists in $DEPS/apt)"
-    echo "deb-src http://deb.debian.org/debian bookworm main" >"$DEPS/apt/sources.list"
-    local o=(-o "Dir::Etc::SourceList=$DEPS/apt/sources.list" -o "Dir::Etc::SourceParts=/dev/null"
+    private_sources "$DEPS/apt"
+    local o=(-o "Dir::Etc::SourceList=$DEPS/apt/sources.list"
+             -o "Dir::Etc::SourceParts=$DEPS/apt/sources.list.d"
              -o "Dir::State::Lists=$DEPS/apt/lists")
     apt-get "${o[@]}" update -qq
     (cd "$DEPS/src" && apt-get "${o[@]}" source --download-only opencv=4.6.0+dfsg-12 >/dev/null)
