@@ -20,21 +20,12 @@
 
 #include "absl/status/statusor.h"
 #include "engine/openvla/pipeline.h"
-#include "episode/episode_types.h"
 #include "episode/episodes.h"
+#include "server/episode_names.h"
 #include "server/metrics.h"
 #include "server/reply_dispatcher.h"
 
 namespace vla::server {
-
-// The episode layer's request and reply types, as the transports name them.
-using episode::DecodeModeName;
-using episode::EndReply;
-using episode::EpisodeConfig;
-using episode::IsValidSessionId;
-using episode::NewSessionId;
-using episode::StartReply;
-using episode::StepReply;
 
 struct WorkerOptions {
   int max_batch = 8;

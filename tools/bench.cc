@@ -98,12 +98,18 @@ ABSL_FLAG(int, hold_sessions, 0,
           "after the runs, allocate this many sessions' KV caches at once and report how many fit");
 ABSL_FLAG(bool, cuda_graphs, true,
           "capture the decode passes as CUDA graphs (false: every op launched; for comparison)");
-ABSL_FLAG(bool, cuda_split_decode_attention, false,
+ABSL_FLAG(bool, cuda_split_decode_attention, true,
           "decode attention split over keys across blocks (CudaBackendOptions::"
-          "split_decode_attention) instead of one block per (row, head)");
-ABSL_FLAG(bool, cuda_tiled_attention, false,
-          "prefill and tower attention through the tiled kernel (CudaBackendOptions::"
-          "tiled_attention) instead of one block per (query row, head)");
+          "split_decode_attention; false: one block per (row, head), for comparison)");
+ABSL_FLAG(std::string, cuda_attention, "tensor_core",
+          "kernel of the prefill and tower attention (CudaBackendOptions::attention_kernel): "
+          "tensor_core | tiled | per_row");
+ABSL_FLAG(bool, cuda_measure_gemms, true,
+          "cuBLASLt algorithms measured per problem class (CudaBackendOptions::"
+          "measure_gemm_algorithms; false: the heuristic's first choice, for comparison)");
+ABSL_FLAG(bool, cuda_fused_gemv, true,
+          "decode RMSNorm + QKV and RMSNorm + gate/up + SiLU·mul as one skinny kernel each "
+          "(CudaBackendOptions::fused_gemv; false: the ops apart, for comparison)");
 ABSL_FLAG(bool, tiny, false, "the tiny model's shapes instead of OpenVLA-7B (CPU smoke runs)");
 ABSL_FLAG(std::string, json, "", "write the results as JSON to this path");
 ABSL_FLAG(uint64_t, seed, 1, "seed of the random weights");
@@ -841,7 +847,19 @@ std::variant<std::unique_ptr<Backend>, Failure> MakeBenchBackend(const std::stri
   CudaBackendOptions options;
   if (!absl::GetFlag(FLAGS_cuda_graphs)) options.max_graphs = 0;
   options.split_decode_attention = absl::GetFlag(FLAGS_cuda_split_decode_attention);
-  options.tiled_attention = absl::GetFlag(FLAGS_cuda_tiled_attention);
+  options.fused_gemv = absl::GetFlag(FLAGS_cuda_fused_gemv);
+  options.measure_gemm_algorithms = absl::GetFlag(FLAGS_cuda_measure_gemms);
+  const std::string kernel = absl::GetFlag(FLAGS_cuda_attention);
+  if (kernel == "tensor_core") {
+    options.attention_kernel = CudaAttentionKernel::kTensorCore;
+  } else if (kernel == "tiled") {
+    options.attention_kernel = CudaAttentionKernel::kTiled;
+  } else if (kernel == "per_row") {
+    options.attention_kernel = CudaAttentionKernel::kPerRow;
+  } else {
+    return Failure{2, absl::StrCat("--cuda_attention=", kernel,
+                                   ": expected tensor_core|tiled|per_row")};
+  }
   absl::StatusOr<std::unique_ptr<Backend>> backend = MakeCudaBackend(*index, options);
   if (!backend.ok()) return Failure{1, backend.status().ToString()};
   return *std::move(backend);
@@ -912,7 +930,9 @@ nlohmann::json DescribeSetup(const std::string& command, const std::string& devi
       {"cuda_graphs", device != "cpu" && absl::GetFlag(FLAGS_cuda_graphs)},
       {"cuda_split_decode_attention",
        device != "cpu" && absl::GetFlag(FLAGS_cuda_split_decode_attention)},
-      {"cuda_tiled_attention", device != "cpu" && absl::GetFlag(FLAGS_cuda_tiled_attention)},
+      {"cuda_attention", device != "cpu" ? absl::GetFlag(FLAGS_cuda_attention) : "-"},
+      {"cuda_fused_gemv", device != "cpu" && absl::GetFlag(FLAGS_cuda_fused_gemv)},
+      {"cuda_measure_gemms", device != "cpu" && absl::GetFlag(FLAGS_cuda_measure_gemms)},
       {"card", card},
       {"model", absl::GetFlag(FLAGS_tiny) ? "tiny (tools/lib/tiny_model.h), random weights"
                                           : "OpenVLA-7B shapes, random weights on the backend"},

@@ -868,14 +868,27 @@ struct OpenVlaModel::Impl {
     return absl::OkStatus();
   }
 
+  // Logits of rows `rows` of `hidden` (every row, in order: no gather). The final norm is fused
+  // into the lm_head product unless a dump wants to see it.
   absl::StatusOr<Tensor> Logits(const Tensor& hidden, std::span<const int32_t> rows) {
     const auto& text = cfg.text;
-    ASSIGN_OR_RETURN(Tensor picked, Alloc(static_cast<int64_t>(rows.size()), text.hidden_size));
-    be->GatherRows(hidden, rows, picked);
+    bool identity = static_cast<int64_t>(rows.size()) == hidden.rows();
+    for (size_t r = 0; r < rows.size() && identity; ++r) {
+      identity = rows[r] == static_cast<int32_t>(r);
+    }
+    Tensor picked = hidden;
+    if (!identity) {
+      ASSIGN_OR_RETURN(picked, Alloc(static_cast<int64_t>(rows.size()), text.hidden_size));
+      be->GatherRows(hidden, rows, picked);
+    }
+    ASSIGN_OR_RETURN(Tensor logits, Alloc(picked.rows(), text.vocab_size));
+    if (!dump) {
+      be->RmsNormMatMul(picked, final_norm, text.rms_norm_eps, lm_head, logits);
+      return logits;
+    }
     ASSIGN_OR_RETURN(Tensor normed, Alloc(picked.rows(), text.hidden_size));
     be->RmsNorm(picked, final_norm, text.rms_norm_eps, normed);
     Dump("llm.final_norm", normed);
-    ASSIGN_OR_RETURN(Tensor logits, Alloc(picked.rows(), text.vocab_size));
     be->MatMul(normed, lm_head, Tensor(), logits);
     return logits;
   }
@@ -955,23 +968,23 @@ struct OpenVlaModel::Impl {
     ASSIGN_OR_RETURN(Tensor hidden, Alloc(num_rows, hidden_size));
     be->EmbedRows(embed, in.ids, hidden);
     const int64_t mlp_width = text.intermediate_size;
-    ASSIGN_OR_RETURN(Tensor normed, Alloc(num_rows, hidden_size));
     ASSIGN_OR_RETURN(Tensor qkv, Alloc(num_rows, hidden_size + 2 * kv_width));
     ASSIGN_OR_RETURN(Tensor attn, Alloc(num_rows, hidden_size));
-    ASSIGN_OR_RETURN(Tensor gate_up, Alloc(num_rows, 2 * mlp_width));
-    ASSIGN_OR_RETURN(Tensor gated, Alloc(num_rows, mlp_width));
+    ASSIGN_OR_RETURN(Tensor mlp, Alloc(num_rows, mlp_width));
     const Tensor query = qkv.ColSlice(0, hidden_size),
                  key = qkv.ColSlice(hidden_size, hidden_size + kv_width),
                  value = qkv.ColSlice(hidden_size + kv_width, hidden_size + 2 * kv_width);
-    const AttentionShape shape{text.num_attention_heads, text.num_key_value_heads, text.head_dim(),
-                               1.0f / std::sqrt(static_cast<float>(text.head_dim())), true};
+    // DecodeAttention rotates Q and K (RoPE) itself.
+    const AttentionShape shape{text.num_attention_heads,
+                               text.num_key_value_heads,
+                               text.head_dim(),
+                               1.0f / std::sqrt(static_cast<float>(text.head_dim())),
+                               true,
+                               text.rope_theta};
     std::vector<DecodeSession> sessions(num_rows);
     for (int layer = 0; layer < text.num_hidden_layers; ++layer) {
       const LlamaLayer& weights = layers[layer];
-      be->RmsNorm(hidden, weights.in_norm, text.rms_norm_eps, normed);
-      be->MatMul(normed, weights.wqkv, Tensor(), qkv);
-      be->Rope(qkv.ColSlice(0, hidden_size + kv_width), in.pos, text.head_dim(),
-               text.rope_theta);  // Q and K heads
+      be->RmsNormMatMul(hidden, weights.in_norm, text.rms_norm_eps, weights.wqkv, qkv);
       for (int64_t r = 0; r < num_rows; ++r) {
         const DecodeItem& item = items[in.row_item[r]];
         const std::vector<uint8_t>& visible = in.visible[layer][in.row_item[r]];
@@ -982,11 +995,8 @@ struct OpenVlaModel::Impl {
       }
       be->DecodeAttention(query, key, value, sessions, shape, attn);
       be->MatMulAdd(attn, weights.wo, hidden);
-      be->RmsNorm(hidden, weights.post_norm, text.rms_norm_eps, normed);
-      be->MatMul(normed, weights.gate_up, Tensor(), gate_up);
-      be->SiluMul(gate_up.ColSlice(0, mlp_width), gate_up.ColSlice(mlp_width, 2 * mlp_width),
-                  gated);
-      be->MatMulAdd(gated, weights.down, hidden);
+      be->RmsNormGateUp(hidden, weights.post_norm, text.rms_norm_eps, weights.gate_up, mlp);
+      be->MatMulAdd(mlp, weights.down, hidden);
     }
     std::vector<int32_t> all(num_rows);
     for (int64_t r = 0; r < num_rows; ++r) all[r] = static_cast<int32_t>(r);

@@ -6,10 +6,11 @@
 #
 # Usage: tests/sanitize/run.sh asan|tsan [BUILD_DIR]   (default build-asan / build-tsan)
 #   asan: AddressSanitizer + LeakSanitizer + UBSan over every selection, engine, tools, golden,
-#         episode, server and clients test but ReuseExactnessTest (bit-for-bit reuse against
-#         full recomputes: a third of the run's CPU alone, while its reuse paths also run in
-#         EngineWorkerTest's every-policy episodes), and the e2e suites below. Its build also holds the fuzz targets
-#         (tests/fuzz/run.sh reuses it).
+#         episode, server, server/http (the REST and WebSocket codecs, request parsing, client
+#         episodes) and clients test but ReuseExactnessTest (bit-for-bit reuse against full
+#         recomputes: a third of the run's CPU alone, while its reuse paths also run in
+#         EngineWorkerTest's every-policy episodes), and the e2e suites below. Its build also
+#         holds the fuzz targets (tests/fuzz/run.sh reuses it).
 #   tsan: ThreadSanitizer over the engine worker's threaded tests (EngineWorker*: the engine
 #         thread, its queue, batching, callbacks on the reply thread and Stop, with client threads
 #         calling at once; ReplyDispatcher*: posters racing a drain;
@@ -39,8 +40,8 @@ E2E_SUITES='^(ServerE2eTest|HardeningE2eTest|SecurityE2eTest|SessionMetadataE2eT
 case $mode in
   asan)
     targets=(vla_selection_tests vla_engine_tests vla_tools_tests vla_golden_tests vla_episode_tests
-             vla_server_tests vla_clients_tests vla_e2e_tests vla_tiny_model)
-    runs=("vla_selection_tests|vla_engine_tests|vla_tools_tests|vla_golden_tests|vla_episode_tests|vla_server_tests|vla_clients_tests . ^ReuseExactnessTest\\."
+             vla_server_tests vla_http_tests vla_clients_tests vla_e2e_tests vla_tiny_model)
+    runs=("vla_selection_tests|vla_engine_tests|vla_tools_tests|vla_golden_tests|vla_episode_tests|vla_server_tests|vla_http_tests|vla_clients_tests . ^ReuseExactnessTest\\."
           "vla_e2e_tests $E2E_SUITES")
     ;;
   tsan)
