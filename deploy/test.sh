@@ -21,6 +21,37 @@ step "deploy/install-deps.sh"
 timeout 1200 deploy/install-deps.sh
 BUILD_DIR="${BUILD_DIR:-build}"
 JOBS="${JOBS:-$(nproc)}"
+
+# --- The pinned Python environments, made in the background ------------------------------------
+# The Python client's, the transport tests' and the golden reference's environments are mostly
+# downloads and unpacking (apt, pip), so they are made one after another in the background while
+# the build and the tests use the CPUs; the step that needs one waits for it (env_ready). Logs
+# and exit statuses: $ENV_LOGS/NAME.log, NAME.rc. A mode of off skips an environment.
+ENV_LOGS="$BUILD_DIR/env-installs"
+env_installers=()  # "NAME SCRIPT TIMEOUT_S"
+if [[ "${VLA_PYTHON_CLIENT:-auto}" != off ]]; then
+  env_installers+=("python-client clients/python/install.sh 900")
+fi
+if [[ "${VLA_TRANSPORT_TESTS:-auto}" != off ]]; then
+  env_installers+=("transports tests/transports/install.sh 1200")
+fi
+if [[ "${VLA_REFERENCE:-auto}" != off ]]; then
+  env_installers+=("reference tests/golden/install-reference.sh 1800")
+fi
+mkdir -p "$ENV_LOGS"
+rm -f "$ENV_LOGS"/*.rc
+step "the Python environments, in the background: ${env_installers[*]:-none}"
+(
+  for e in "${env_installers[@]}"; do
+    read -r name script limit <<<"$e"
+    rc=0
+    timeout "$limit" "$script" >"$ENV_LOGS/$name.log" 2>&1 </dev/null || rc=$?
+    echo "$rc" >"$ENV_LOGS/$name.rc"
+  done
+) &
+ENV_PID=$!
+# timeout passes the TERM on to the installer it runs.
+trap 'pkill -TERM -P "$ENV_PID" 2>/dev/null || true; kill "$ENV_PID" 2>/dev/null || true' EXIT
 step "deploy/build.sh (the container image's build stage runs the same script)"
 BUILD_DIR="$BUILD_DIR" JOBS="$JOBS" deploy/build.sh
 step "ctest"
@@ -50,14 +81,16 @@ fi
 # --- The Python client (clients/python) against the real vla-server ---------------------------
 # VLA_PYTHON_CLIENT=auto (default): skipped, with a message, only when the Debian archive or PyPI
 # cannot be reached; =require: fail then instead; =off: skip it.
-# install_env SCRIPT TIMEOUT_S MODE WHAT: runs an environment installer whose status 75 (or a
-# timeout) means "the Debian archive or PyPI is unreachable". Returns 0 when ready, 2 when that
-# happened under MODE=auto (the caller skips its tests, saying so), 1 on any failure (also
-# unreachable under MODE=require).
-install_env() {
-  local script=$1 limit=$2 mode=$3 what=$4 rc=0
-  step "$script"
-  timeout "$limit" "$script" || rc=$?
+# env_ready NAME MODE WHAT: waits for the background installer NAME and prints its log; status
+# 75 (or a timeout) means "the Debian archive or PyPI is unreachable". Returns 0 when ready, 2
+# when that happened under MODE=auto (the caller skips its tests, saying so), 1 on any failure
+# (also unreachable under MODE=require).
+env_ready() {
+  local name=$1 mode=$2 what=$3 rc
+  step "waiting for $what (made in the background, $ENV_LOGS/$name.log)"
+  while [[ ! -f "$ENV_LOGS/$name.rc" ]] && kill -0 "$ENV_PID" 2>/dev/null; do sleep 2; done
+  sed 's/^/  | /' "$ENV_LOGS/$name.log" 2>/dev/null || true
+  rc=$(cat "$ENV_LOGS/$name.rc" 2>/dev/null || echo 1)
   if [[ $rc -eq 75 || $rc -eq 124 ]]; then
     if [[ "$mode" == require ]]; then
       echo "test.sh: $what cannot be installed (status $rc) and is required"
@@ -66,21 +99,22 @@ install_env() {
     step "$what SKIPPED: the Debian archive or PyPI is unreachable (status $rc)"
     return 2
   elif [[ $rc -ne 0 ]]; then
-    echo "test.sh: $script failed (status $rc)"
+    echo "test.sh: the installer of $what failed (status $rc)"
     return 1
   fi
+  step "$what ready"
 }
 
-# venv_pytest MODE INSTALLER INSTALL_TIMEOUT_S VENV TESTS WHAT: makes the pinned venv VENV with
-# INSTALLER (install_env) and runs pytest on TESTS in it (at most 600 s) against the built
-# vla-server. MODE: auto | require | off, as install_env takes it. 0: passed or skipped.
+# venv_pytest MODE ENV VENV TESTS WHAT: waits for the pinned venv VENV (the background installer
+# ENV) and runs pytest on TESTS in it (at most 600 s) against the built vla-server. MODE: auto |
+# require | off, as env_ready takes it. 0: passed or skipped.
 venv_pytest() {
-  local mode=$1 installer=$2 limit=$3 venv=$4 tests=$5 what=$6 rc=0
+  local mode=$1 env=$2 venv=$3 tests=$4 what=$5 rc=0
   if [[ "$mode" == off ]]; then
     step "$what skipped (off)"
     return 0
   fi
-  install_env "$installer" "$limit" "$mode" "the environment of $what" || rc=$?
+  env_ready "$env" "$mode" "the environment of $what" || rc=$?
   [[ $rc -eq 2 ]] && return 0
   [[ $rc -ne 0 ]] && return 1
   step "pytest $tests (vla-server from $BUILD_DIR)"
@@ -93,7 +127,7 @@ venv_pytest() {
     *) echo "test.sh: $what failed (pytest status $rc)"; return 1 ;;
   esac
 }
-venv_pytest "${VLA_PYTHON_CLIENT:-auto}" clients/python/install.sh 900 \
+venv_pytest "${VLA_PYTHON_CLIENT:-auto}" python-client \
   "${VLA_PY_CLIENT_VENV:-$HOME/.cache/vla-python-client-venv}" clients/python/tests \
   "the Python client tests"
 
@@ -101,7 +135,7 @@ venv_pytest "${VLA_PYTHON_CLIENT:-auto}" clients/python/install.sh 900 \
 # openpi-client's WebsocketClientPolicy, requests + json-numpy (pinned: tests/transports/install.sh)
 # against the built vla-server (~3 min). VLA_TRANSPORT_TESTS=auto (default) | require | off, as
 # VLA_PYTHON_CLIENT.
-venv_pytest "${VLA_TRANSPORT_TESTS:-auto}" tests/transports/install.sh 1200 \
+venv_pytest "${VLA_TRANSPORT_TESTS:-auto}" transports \
   "${VLA_TRANSPORTS_VENV:-$HOME/.cache/vla-transports-venv}" tests/transports "the transport tests"
 
 # --- The golden reference, regenerated (tests/golden/README.md) --------------------------------
@@ -111,8 +145,7 @@ golden_reference() {
     step "golden regeneration skipped (VLA_REFERENCE=off)"
     return 0
   fi
-  install_env tests/golden/install-reference.sh 1800 "$reference" "the golden reference environment" \
-    || rc=$?
+  env_ready reference "$reference" "the golden reference environment" || rc=$?
   [[ $rc -eq 2 ]] && return 0
   [[ $rc -ne 0 ]] && return 1
   local ref_py="${VLA_REFERENCE_VENV:-$HOME/.cache/vla-reference-venv}/bin/python"

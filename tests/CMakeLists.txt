@@ -2,6 +2,16 @@
 # no edit here. ctest runs every GoogleTest case (gtest_discover_tests) and the e2e scripts.
 include(GoogleTest)
 
+# Build time (CI has 2 cores): the test code itself is compiled at -O1 (what it calls, the
+# libraries, keeps the build type's flags: a test's time is theirs), and the headers every test file
+# of a binary parses are precompiled once per binary. Together they halve the test binaries' compile
+# time, which was half of a clean build (tests/bench/ci-time-notes.md).
+set(VLA_TEST_PCH <gtest/gtest.h> <gmock/gmock.h> <algorithm> <chrono> <filesystem> <memory>
+    <optional> <string> <thread> <vector> <absl/status/status.h> <absl/status/statusor.h>
+    <absl/strings/str_cat.h>)
+# The binaries that link the gRPC client library parse gRPC's and the protocol's headers too.
+set(VLA_TEST_PCH_GRPC ${VLA_TEST_PCH} <grpcpp/grpcpp.h> <vla/v1/policy.grpc.pb.h>)
+
 function(vla_add_gtest_dir name dir)
   file(GLOB srcs CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/*.cc)
   if(NOT srcs)
@@ -9,6 +19,12 @@ function(vla_add_gtest_dir name dir)
   endif()
   add_executable(${name} ${srcs})
   target_link_libraries(${name} PRIVATE ${ARGN} GTest::gtest GTest::gtest_main GTest::gmock)
+  target_compile_options(${name} PRIVATE -O1)
+  if("vla_client_lib" IN_LIST ARGN)
+    target_precompile_headers(${name} PRIVATE ${VLA_TEST_PCH_GRPC})
+  else()
+    target_precompile_headers(${name} PRIVATE ${VLA_TEST_PCH})
+  endif()
   target_compile_definitions(${name} PRIVATE
     VLA_SOURCE_DIR="${CMAKE_SOURCE_DIR}" VLA_BINARY_DIR="${CMAKE_BINARY_DIR}"
     VLA_DEFAULT_MODEL_DIR="${VLA_DEFAULT_MODEL_DIR}")
