@@ -1,9 +1,35 @@
 #include "server/engine_worker.h"
 
 #include <algorithm>
+#include <cstdio>
 #include <set>
 
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+
 namespace vla::server {
+
+absl::StatusOr<FaultInjection> ParseFaultInjection(absl::string_view spec) {
+  static constexpr std::pair<absl::string_view, InjectedFault> kFaults[] = {
+      {"device_lost", InjectedFault::kDeviceLost}, {"out_of_memory", InjectedFault::kOutOfMemory}};
+  const size_t at = spec.find('@');
+  const absl::string_view name = spec.substr(0, at);
+  FaultInjection injection;
+  if (at != absl::string_view::npos &&
+      (!absl::SimpleAtoi(spec.substr(at + 1), &injection.after_steps) ||
+       injection.after_steps < 0)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("fault injection '", spec, "': the step count after '@' must be >= 0"));
+  }
+  for (const auto& [fault_name, fault] : kFaults) {
+    if (name == fault_name) {
+      injection.fault = fault;
+      return injection;
+    }
+  }
+  return absl::InvalidArgumentError(absl::StrCat(
+      "fault injection '", spec, "': the fault is device_lost or out_of_memory (KIND[@STEPS])"));
+}
 
 struct EngineWorker::Job {
   enum Kind { kStart, kStep, kEnd } kind;
@@ -56,6 +82,10 @@ void EngineWorker::Stop() {
 }
 
 void EngineWorker::Enqueue(std::unique_ptr<Job> job) {
+  if (device_lost_) {
+    job->Fail(DeviceLostError("the device of this server failed; it no longer serves"));
+    return;
+  }
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (!stopping_) {
@@ -129,7 +159,8 @@ void EngineWorker::Run() {
 }
 
 void EngineWorker::Process(std::deque<std::unique_ptr<Job>>& jobs) {
-  while (!jobs.empty()) {
+  while (!jobs.empty() && !device_lost_) {
+    MaybeInjectFault();
     std::vector<std::unique_ptr<Job>> batch;
     std::set<std::string> in_batch;  // sessions of the batch (a Predict has its own)
     while (!jobs.empty()) {
@@ -149,17 +180,51 @@ void EngineWorker::Process(std::deque<std::unique_ptr<Job>>& jobs) {
     }
     if (!batch.empty()) RunSteps(batch);
   }
+  for (const auto& job : jobs) {  // left when the device was lost
+    job->Fail(DeviceLostError(absl::StrCat("the device of this server failed (",
+                                           lost_status_.message(), "); it no longer serves")));
+  }
+  jobs.clear();
   UpdateGauges();
+}
+
+void EngineWorker::OnDeviceLost(std::function<void()> handler) {
+  std::lock_guard<std::mutex> lock(mu_);
+  on_device_lost_ = std::move(handler);
+}
+
+void EngineWorker::CheckDevice(const absl::Status& status) {
+  if (!IsDeviceLost(status) || device_lost_) return;
+  lost_status_ = status;
+  device_lost_ = true;
+  std::fprintf(stderr, "vla-server: the device is lost: %s\n",
+               std::string(status.message()).c_str());
+  std::function<void()> handler;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    handler = on_device_lost_;
+  }
+  if (handler) handler();
+}
+
+void EngineWorker::MaybeInjectFault() {
+  if (!options_.inject_fault || step_batches_ < options_.inject_fault->after_steps) return;
+  const absl::Status s = pipeline_->model().backend()->InjectFault(options_.inject_fault->fault);
+  std::fprintf(stderr, "vla-server: fault injected after %d step batches: %s\n", step_batches_,
+               s.ToString().c_str());
+  options_.inject_fault.reset();
 }
 
 void EngineWorker::RunStart(Job& job) {
   absl::StatusOr<StartReply> reply = episodes_.Start(job.config);
+  CheckDevice(reply.status());
   if (reply.ok() && metrics_) metrics_->SessionEvent("started");
   job.start_done(std::move(reply));
 }
 
 void EngineWorker::RunEnd(Job& job) {
   absl::StatusOr<EndReply> reply = episodes_.End(job.session_id, job.owner);
+  CheckDevice(reply.status());
   if (reply.ok() && metrics_) metrics_->SessionEvent("ended");
   job.end_done(std::move(reply));
 }
@@ -168,7 +233,9 @@ void EngineWorker::RunSteps(std::vector<std::unique_ptr<Job>>& jobs) {
   std::vector<episode::StepRequest> requests;
   requests.reserve(jobs.size());
   for (const auto& job : jobs) requests.push_back(std::move(job->step));
+  ++step_batches_;
   episodes_.Step(requests, [&](size_t i, episode::StepOutcome outcome) {
+    CheckDevice(outcome.reply.status());
     if (outcome.ran) ObserveStep(outcome);
     jobs[i]->step_done(std::move(outcome.reply));
   });

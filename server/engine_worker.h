@@ -8,17 +8,20 @@
 // the engine thread) and must not block. Stop() returns once every callback has run.
 #pragma once
 
+#include <atomic>
 #include <chrono>
 #include <condition_variable>
 #include <deque>
 #include <functional>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "engine/backend.h"
 #include "engine/openvla/pipeline.h"
 #include "episode/episodes.h"
 #include "server/episode_names.h"
@@ -26,6 +29,16 @@
 #include "server/reply_dispatcher.h"
 
 namespace vla::server {
+
+// Testing what a fault does to a serving process (vla-server --debug_inject_fault): the backend
+// is made to have `fault` (Backend::InjectFault) once the worker has run `after_steps` Step
+// batches, before its next job.
+struct FaultInjection {
+  InjectedFault fault = InjectedFault::kDeviceLost;
+  int after_steps = 0;
+};
+// "device_lost@N" | "out_of_memory@N" (N >= 0 Step batches; "@N" may be left out: 0).
+absl::StatusOr<FaultInjection> ParseFaultInjection(absl::string_view spec);
 
 struct WorkerOptions {
   int max_batch = 8;
@@ -37,6 +50,7 @@ struct WorkerOptions {
   int remembered_sessions = 4096;
   // Completion callbacks on a thread of their own (reply_dispatcher.h) rather than the engine's.
   bool reply_thread = true;
+  std::optional<FaultInjection> inject_fault;  // testing only; none by default
 };
 
 class EngineWorker {
@@ -51,6 +65,13 @@ class EngineWorker {
 
   const openvla::ModelInfo& model_info() const { return pipeline_->info(); }
   const WorkerOptions& options() const { return options_; }
+  // True once a job failed with a lost device (IsDeviceLost: a sticky CUDA error). From then on
+  // every queued and every new job fails UNAVAILABLE at once; the process should stop serving
+  // and exit so that its supervisor starts a fresh one (vla-server does).
+  bool device_lost() const { return device_lost_.load(); }
+  // `handler` runs on the engine thread when the device is found lost, before the reply of the
+  // job that found it is sent (vla-server turns its health NOT_SERVING there). Thread-safe.
+  void OnDeviceLost(std::function<void()> handler);
 
   void Start();
   // Refuses new jobs (UNAVAILABLE), finishes the queued ones, joins the thread.
@@ -78,6 +99,9 @@ class EngineWorker {
   void RunEnd(Job& job);
   void RunSteps(std::vector<std::unique_ptr<Job>>& steps);
   void ObserveStep(const episode::StepOutcome& outcome);
+  // Enters the lost state when `status` says the device is lost.
+  void CheckDevice(const absl::Status& status);
+  void MaybeInjectFault();
   void Expire();
   void UpdateGauges();
 
@@ -98,6 +122,10 @@ class EngineWorker {
   std::condition_variable cv_;
   std::deque<std::unique_ptr<Job>> queue_;
   bool stopping_ = false;
+  std::atomic<bool> device_lost_{false};
+  absl::Status lost_status_;  // the first lost-device error; engine thread only
+  std::function<void()> on_device_lost_;  // guarded by mu_
+  int step_batches_ = 0;      // Step batches run (for inject_fault)
   std::thread thread_;
   episode::Episodes episodes_;  // engine-thread state
 };

@@ -75,6 +75,10 @@ ABSL_FLAG(int, http_max_connections, 256,
           "most open REST + WebSocket connections (past it: 503); idle ones close after "
           "--session_ttl_seconds; bodies and messages are capped at --max_receive_message_bytes");
 ABSL_FLAG(int, http_threads, 2, "I/O threads of the REST + WebSocket ports");
+ABSL_FLAG(std::string, debug_inject_fault, "",
+          "testing only: KIND[@STEPS] makes the backend have the fault device_lost (as a sticky "
+          "CUDA error; on CUDA a real one) or out_of_memory (the next allocation fails) after "
+          "STEPS (default 0) Step batches; a lost device makes the server exit with status 3");
 
 namespace {
 
@@ -110,6 +114,7 @@ absl::StatusOr<std::unique_ptr<vla::server::http::HttpServer>> StartHttpServer(
 }
 
 std::atomic<bool> g_stop{false};
+constexpr int kExitDeviceLost = 3;  // the exit status after a lost device (--help says so)
 void OnSignal(int) { g_stop = true; }
 
 int Fail(const absl::Status& s) {
@@ -140,8 +145,15 @@ absl::StatusOr<std::unique_ptr<vla::openvla::Pipeline>> LoadPipeline(
   return vla::openvla::Pipeline::Create(*options, std::move(*backend));
 }
 
-vla::server::WorkerOptions WorkerOptionsFromFlags(vla::selection::PolicyKind default_policy) {
+absl::StatusOr<vla::server::WorkerOptions> WorkerOptionsFromFlags(
+    vla::selection::PolicyKind default_policy) {
   vla::server::WorkerOptions options;
+  if (const std::string fault = absl::GetFlag(FLAGS_debug_inject_fault); !fault.empty()) {
+    absl::StatusOr<vla::server::FaultInjection> injection =
+        vla::server::ParseFaultInjection(fault);
+    if (!injection.ok()) return injection.status();
+    options.inject_fault = *injection;
+  }
   options.max_batch = std::max(1, absl::GetFlag(FLAGS_max_batch));
   options.session_ttl = std::chrono::seconds(absl::GetFlag(FLAGS_session_ttl_seconds));
   options.max_sessions = absl::GetFlag(FLAGS_max_sessions);
@@ -249,6 +261,8 @@ int main(int argc, char** argv) {
   if (!authenticator.ok()) return Fail(authenticator.status());
   auto policy = vla::selection::ParsePolicyKind(absl::GetFlag(FLAGS_default_policy));
   if (!policy.ok()) return Fail(policy.status());
+  absl::StatusOr<vla::server::WorkerOptions> worker_options = WorkerOptionsFromFlags(*policy);
+  if (!worker_options.ok()) return Fail(worker_options.status());
   vla::openvla::PipelineOptions popts;
   auto pipeline = LoadPipeline(&popts);
   if (!pipeline.ok()) return Fail(pipeline.status());
@@ -261,7 +275,7 @@ int main(int argc, char** argv) {
   }
   metrics.SetModelInfo(std::filesystem::path(popts.model_dir).filename().string(),
                        (*pipeline)->info().device);
-  vla::server::EngineWorker worker(WorkerOptionsFromFlags(*policy), std::move(*pipeline), &metrics);
+  vla::server::EngineWorker worker(*worker_options, std::move(*pipeline), &metrics);
   worker.Start();
   const vla::server::ServiceOptions service_options =
       ServiceOptionsFromFlags(popts.model_dir, *std::move(authenticator));
@@ -275,13 +289,25 @@ int main(int argc, char** argv) {
   auto http = StartHttpServer(&worker, &metrics, service_options, tls_files, &http_addrs);
   if (!http.ok()) return Fail(http.status());
   PrintHttpBanner(http_addrs);
+  grpc::Server* grpc_server = server->get();
+  vla::server::http::HttpServer* http_server = http->get();
+  worker.OnDeviceLost([grpc_server, http_server] {
+    grpc_server->GetHealthCheckService()->SetServingStatus(false);
+    if (http_server != nullptr) http_server->SetServing(false);
+  });
   WriteReadyFile(grpc_addr, metrics, http_addrs);
-  while (!g_stop) std::this_thread::sleep_for(std::chrono::milliseconds(100));
-  std::fprintf(stderr, "vla-server: draining\n");
+  while (!g_stop && !worker.device_lost()) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+  // A lost device (a sticky CUDA error) cannot recover in this process: stop serving (health
+  // NOT_SERVING, every call UNAVAILABLE) and exit non-zero so that the supervisor restarts it.
+  const bool device_lost = worker.device_lost();
+  std::fprintf(stderr, "vla-server: %s\n",
+               device_lost ? "the device is lost: not serving, exiting with status 3" : "draining");
   (*server)->GetHealthCheckService()->SetServingStatus(false);
   if (*http) (*http)->SetServing(false);
   worker.Stop();               // queued jobs finish; new ones get UNAVAILABLE
   if (*http) (*http)->Stop();  // after the worker: its callbacks post to the HTTP threads
   (*server)->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));
-  return 0;
+  return device_lost ? kExitDeviceLost : 0;
 }

@@ -1,7 +1,8 @@
 // End-to-end tests of the server's answers to malformed and stale requests, against the real
 // build/bin/vla-server: string fields that are not UTF-8 (INVALID_ARGUMENT naming the field, on
 // every RPC that has strings, unary and streaming), sessions that expired or ended (the message
-// says which), and --help of every binary (lists the program's own flags).
+// says which), a lost device and a full one (--debug_inject_fault), and --help of every binary
+// (lists the program's own flags).
 //
 // The requests are sent through the generated stub without the client library, so no session
 // metadata goes along (metadata must be ASCII), and protobuf serializes the bytes as given.
@@ -16,8 +17,11 @@
 #include <thread>
 #include <vector>
 
+#include <sys/wait.h>
+
 #include "absl/strings/str_cat.h"
 #include "clients/synthetic_episode.h"
+#include "grpc/health/v1/health.grpc.pb.h"
 #include "process_util.h"
 #include "test_server.h"
 #include "vla/v1/policy.grpc.pb.h"
@@ -203,6 +207,50 @@ TEST_F(HardeningE2eTest, AStepOnASessionWhoseTtlRanOutSaysItExpired) {
   const grpc::Status end = End(id);
   EXPECT_EQ(end.error_code(), grpc::StatusCode::NOT_FOUND) << end.error_message();
   EXPECT_THAT(end.error_message(), HasSubstr("expired"));
+}
+
+// A lost device (as a sticky CUDA error, injected after one Step batch): the Step that meets it
+// and every call after it answer UNAVAILABLE, health says NOT_SERVING from before that first
+// answer (or the server has gone), and the process exits with status 3 for its supervisor to
+// restart it.
+TEST_F(HardeningE2eTest, ALostDeviceAnswersUnavailableAndTheServerExitsForARestart) {
+  ASSERT_NO_FATAL_FAILURE(StartServer({"--debug_inject_fault=device_lost@1"}));
+  auto health = grpc::health::v1::Health::NewStub(
+      grpc::CreateChannel(server_->grpc_address(), grpc::InsecureChannelCredentials()));
+  pb::StartEpisodeResponse started;
+  ASSERT_TRUE(Start(StartRequest(), &started).ok());
+  const std::string id = started.session_id();
+  ASSERT_TRUE(Step(id, 0).ok());
+  const grpc::Status lost = Step(id, 1);
+  EXPECT_EQ(lost.error_code(), grpc::StatusCode::UNAVAILABLE) << lost.error_message();
+  EXPECT_THAT(lost.error_message(), HasSubstr("injected fault"));
+  grpc::health::v1::HealthCheckResponse checked;
+  const grpc::Status check =
+      health->Check(Context().get(), grpc::health::v1::HealthCheckRequest(), &checked);
+  if (check.ok()) {
+    EXPECT_EQ(checked.status(), grpc::health::v1::HealthCheckResponse::NOT_SERVING);
+  } else {
+    EXPECT_EQ(check.error_code(), grpc::StatusCode::UNAVAILABLE) << check.error_message();
+  }
+  const std::optional<int> status = server_->WaitExit(std::chrono::seconds(30));
+  ASSERT_TRUE(status.has_value()) << "the server still runs 30 s after its device was lost"
+                                  << server_->Log();
+  EXPECT_TRUE(WIFEXITED(*status) && WEXITSTATUS(*status) == 3)
+      << vla::testing::DescribeWaitStatus(*status) << server_->Log();
+  EXPECT_THAT(server_->Log(), HasSubstr("the device is lost"));
+  if (HasFailure()) std::cerr << server_->Log() << "\n";
+  server_.reset();
+}
+
+// A full device (the next allocation fails, injected before the first job): that StartEpisode
+// answers RESOURCE_EXHAUSTED, the next one succeeds and steps, and the server stays up.
+TEST_F(HardeningE2eTest, AFullDeviceFailsOneStartWithResourceExhausted) {
+  ASSERT_NO_FATAL_FAILURE(StartServer({"--debug_inject_fault=out_of_memory@0"}));
+  pb::StartEpisodeResponse started;
+  const grpc::Status full = Start(StartRequest(), &started);
+  EXPECT_EQ(full.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << full.error_message();
+  ASSERT_TRUE(Start(StartRequest(), &started).ok());
+  EXPECT_TRUE(Step(started.session_id(), 0).ok());
 }
 
 // Small but concurrent: unary sessions on their own threads and a stream at the same time, so

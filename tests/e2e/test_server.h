@@ -108,6 +108,12 @@ class TestServer {
     }
   }
 
+  // Waits up to `timeout` for the server to exit by itself; its wait status if it did.
+  std::optional<int> WaitExit(std::chrono::milliseconds timeout) {
+    if (process_ == nullptr) return std::nullopt;
+    return process_->WaitFor(timeout);
+  }
+
   // SIGKILL, as a crash would; then reaps it.
   void Kill() {
     if (process_ == nullptr) return;

@@ -1,11 +1,13 @@
 // The engine worker's session bookkeeping around reuse, in process (no gRPC): a retried
 // timestep, a step that fails in selection and a step the engine fails leave no stale state
-// behind, and every policy runs whole episodes.
+// behind, every policy runs whole episodes, and a lost or full device (injected faults) is
+// answered.
 #include "server/engine_worker.h"
 #include "tests/common/synthetic_rgb_frame.h"
 
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <future>
 #include <memory>
 #include <string>
@@ -36,13 +38,15 @@ struct Pending {
 
 class EngineWorkerTest : public ::testing::Test {
  protected:
-  void SetUp() override {
+  void SetUp() override { ASSERT_NO_FATAL_FAILURE(MakeWorker(WorkerOptions{})); }
+  void MakeWorker(const WorkerOptions& options) {
+    worker_.reset();
     openvla::PipelineOptions o;
     o.model_dir = VLA_DEFAULT_MODEL_DIR;
     o.kv_budget_bytes = 1LL << 30;
     auto p = openvla::Pipeline::Create(o, MakeCpuBackend());
     ASSERT_TRUE(p.ok()) << p.status() << " (build the vla_tiny_model target)";
-    worker_ = std::make_unique<EngineWorker>(WorkerOptions{}, std::move(*p), nullptr);
+    worker_ = std::make_unique<EngineWorker>(options, std::move(*p), nullptr);
   }
   void TearDown() override { worker_.reset(); }
 
@@ -177,6 +181,59 @@ TEST_F(EngineWorkerTest, EveryPolicyRunsAWholeEpisode) {
     absl::StatusOr<EndReply> e = end.Get();
     ASSERT_TRUE(e.ok());
     EXPECT_EQ(e->steps, 4);
+  }
+}
+
+TEST_F(EngineWorkerTest, ALostDeviceFailsItsStepAndEveryJobAfterIt) {
+  WorkerOptions options;
+  options.inject_fault = FaultInjection{InjectedFault::kDeviceLost, 1};
+  ASSERT_NO_FATAL_FAILURE(MakeWorker(options));
+  std::atomic<int> handler_calls{0};
+  worker_->OnDeviceLost([&] { ++handler_calls; });
+  worker_->Start();
+  Start(Config(PolicyKind::kInfoEntropy, kA));
+  ASSERT_TRUE(Step(kA, 0, SyntheticRgbFrame(0)).ok());
+  EXPECT_FALSE(worker_->device_lost());
+  // One Step batch has run: the fault is injected before the next job, which meets it.
+  absl::StatusOr<StepReply> r = Step(kA, 1, SyntheticRgbFrame(1));
+  ASSERT_FALSE(r.ok());
+  EXPECT_TRUE(IsDeviceLost(r.status())) << r.status();
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kUnavailable);
+  EXPECT_TRUE(worker_->device_lost());
+  EXPECT_EQ(handler_calls.load(), 1);
+  absl::StatusOr<StepReply> after = Step(kA, 2, SyntheticRgbFrame(2));
+  EXPECT_EQ(after.status().code(), absl::StatusCode::kUnavailable) << after.status();
+  Pending<StartReply> start;
+  worker_->SubmitStart(Config(PolicyKind::kNone, kB), start.Callback());
+  EXPECT_EQ(start.Get().status().code(), absl::StatusCode::kUnavailable);
+  EXPECT_EQ(handler_calls.load(), 1);
+}
+
+TEST_F(EngineWorkerTest, AFullDeviceFailsOneStartWithResourceExhausted) {
+  WorkerOptions options;
+  options.inject_fault = FaultInjection{InjectedFault::kOutOfMemory, 0};
+  ASSERT_NO_FATAL_FAILURE(MakeWorker(options));
+  worker_->Start();
+  Pending<StartReply> full;
+  worker_->SubmitStart(Config(PolicyKind::kInfoEntropy, kA), full.Callback());
+  EXPECT_EQ(full.Get().status().code(), absl::StatusCode::kResourceExhausted);
+  Start(Config(PolicyKind::kInfoEntropy, kA));
+  EXPECT_TRUE(Step(kA, 0, SyntheticRgbFrame(0)).ok());
+  EXPECT_FALSE(worker_->device_lost());
+}
+
+TEST(FaultInjectionSpecTest, KindAndStepCount) {
+  absl::StatusOr<FaultInjection> f = ParseFaultInjection("device_lost@3");
+  ASSERT_TRUE(f.ok()) << f.status();
+  EXPECT_EQ(f->fault, InjectedFault::kDeviceLost);
+  EXPECT_EQ(f->after_steps, 3);
+  f = ParseFaultInjection("out_of_memory");
+  ASSERT_TRUE(f.ok()) << f.status();
+  EXPECT_EQ(f->fault, InjectedFault::kOutOfMemory);
+  EXPECT_EQ(f->after_steps, 0);
+  for (const char* bad : {"", "device_lost@", "device_lost@-1", "device_lost@x", "oom@1"}) {
+    EXPECT_EQ(ParseFaultInjection(bad).status().code(), absl::StatusCode::kInvalidArgument)
+        << bad;
   }
 }
 
