@@ -202,12 +202,15 @@ struct CudaBackendOptions {
   // 0 turns them off (every scope returns false).
   int max_graphs = 32;
   // DecodeAttention split over keys across blocks (flash-decoding: ≈ 2 blocks per SM at any
-  // batch, merged by a second kernel) instead of one block per (row, head). Off by default until
-  // the op tests (tests/engine/ops/decode_attention_test.cc runs both) have passed on a GPU.
+  // batch, merged by a second kernel) instead of one block per (row, head); its op tests
+  // (tests/engine/ops/decode_attention_test.cc runs both) passed on an H200 (2026-12-21).
   bool split_decode_attention = true;
   // cuBLASLt's algorithm for each product measured among its heuristic's top candidates, once per
-  // problem class (engine/cuda/gemm_planner.h); false: the heuristic's first choice.
-  bool measure_gemm_algorithms = true;
+  // problem class (engine/cuda/gemm_planner.h); false: the heuristic's first choice. Off: it gained
+  // nothing on an H200 (2026-12-21: batch 1 44.6 vs 44.7 ms, batch 8 153.1 vs 152.2 ms), and a
+  // choice made by timing can differ between two backends or two processes, so their results
+  // would differ in the last bits (it did under compute-sanitizer's slower timing).
+  bool measure_gemm_algorithms = false;
   // Which kernel runs Attention (tests/engine/ops/attention_test.cc runs every case on each).
   CudaAttentionKernel attention_kernel = CudaAttentionKernel::kTensorCore;
 };

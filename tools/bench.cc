@@ -104,7 +104,7 @@ ABSL_FLAG(bool, cuda_split_decode_attention, true,
 ABSL_FLAG(std::string, cuda_attention, "tensor_core",
           "kernel of the prefill and tower attention (CudaBackendOptions::attention_kernel): "
           "tensor_core | tiled | per_row");
-ABSL_FLAG(bool, cuda_measure_gemms, true,
+ABSL_FLAG(bool, cuda_measure_gemms, false,
           "cuBLASLt algorithms measured per problem class (CudaBackendOptions::"
           "measure_gemm_algorithms; false: the heuristic's first choice, for comparison)");
 ABSL_FLAG(bool, cuda_fused_gemv, true,

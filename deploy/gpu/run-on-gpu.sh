@@ -8,11 +8,12 @@
 #   unpack  the bundle into build-gpu/ (binaries, tiny model, runtime closure of shared libs)
 #   env     nvidia-smi, driver/CUDA libraries found, `ldd` of every binary (missing libs)
 #   ops     vla_ops_tests (CUDA against CPU, every op)
+#   model_kernels  the whole-model CUDA-vs-CPU tests with each kernel choice reverted in turn
 #   golden  vla_golden_tests (the golden cases, on CUDA where the tests do so)
 #   bench   vla-bench --device=cuda at batch 1, 8, 16, 32, with and without reuse (InfoEntropy)
 #   ablation  greedy full-recompute passes with one kernel choice reverted at a time, and all of
 #             them reverted (the landed kernels of 3289a7a: per-row attention, one decode block per
-#             head, norms and SiLU.mul apart, cuBLASLt's heuristic), and without CUDA graphs: the
+#             head, norms and SiLU.mul apart), with measured cuBLASLt algorithms, and without CUDA graphs: the
 #             baseline of every change, measured in the same run (bench.json "ablation")
 #   anchor  python3 tests/bench/torch_anchor.py (timm + transformers, dynamic and static cache)
 #   episode vla-server --device=cuda on the embedded tiny model + vla-client episode --json
@@ -184,6 +185,19 @@ export -f gtest
 
 # --- tests (normally) ------------------------------------------------------------------------
 run_step ops 90 gtest ops vla_ops_tests
+# The whole-model CUDA-vs-CPU tests once per kernel choice reverted (VLA_TEST_CUDA_KERNELS,
+# tests/engine/ops/tiny_model_cuda_test.cc): which kernel moves the logits' error, in ~3 s each.
+model_kernels() {
+  local v rc=0
+  for v in attention=tiled split_decode=0 fused_gemv=0 attention=per_row,split_decode=0,fused_gemv=0; do
+    echo "=== VLA_TEST_CUDA_KERNELS=$v"
+    VLA_TEST_CUDA_KERNELS=$v gtest "model_${v//[=,]/_}" vla_ops_tests \
+      --gtest_filter='ModelTest.CudaMatchesCpu*' 2>&1 | grep -E "relative error|OK \]|FAILED \]" || rc=1
+  done
+  return $rc
+}
+export -f model_kernels
+run_step model_kernels 40 model_kernels
 run_step golden 90 gtest golden vla_golden_tests
 kernels() { vrun "$BIN/vla-kernel-bench" --device=cuda --iters=20 --json="$OUT/kernels.json"; }
 export -f kernels
@@ -233,11 +247,11 @@ PY
 # ("landed_kernels"), merged into bench.json under "ablation".<key>.
 ablation() {
   local variants=(
-    "landed_kernels:1,8,32:--cuda_attention=per_row --cuda_split_decode_attention=false --cuda_fused_gemv=false --cuda_measure_gemms=false"
+    "landed_kernels:1,8,32:--cuda_attention=per_row --cuda_split_decode_attention=false --cuda_fused_gemv=false"
     "without_tensor_core_attention:1,8:--cuda_attention=tiled"
     "without_split_decode_attention:1,8:--cuda_split_decode_attention=false"
     "without_fused_gemv:1,8:--cuda_fused_gemv=false"
-    "without_measured_gemms:1,8:--cuda_measure_gemms=false"
+    "with_measured_gemms:1,8:--cuda_measure_gemms=true"
     "without_cuda_graphs:1,8:--cuda_graphs=false")
   local v key batches flags rc=0
   for v in "${variants[@]}"; do

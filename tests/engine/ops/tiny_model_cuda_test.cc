@@ -19,6 +19,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <filesystem>
 #include <functional>
 #include <memory>
@@ -28,6 +29,7 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
 #include "engine/backend.h"
 #include "engine/core/status_macros.h"
 #include "engine/openvla/model.h"
@@ -214,15 +216,44 @@ class ModelTest : public ::testing::Test {
     std::unique_ptr<Pipeline> cpu, cuda, cuda_eager;
     std::string skip, error;
   };
+  // VLA_TEST_CUDA_KERNELS (a diagnosis aid for deploy/gpu/run-on-gpu.sh: which kernel moves the
+  // CUDA-vs-CPU error): comma-separated attention=tensor_core|tiled|per_row, split_decode=0|1,
+  // fused_gemv=0|1 on top of the defaults. Unset: the defaults.
+  static absl::StatusOr<CudaBackendOptions> KernelsFromEnv() {
+    CudaBackendOptions options;
+    const char* env = std::getenv("VLA_TEST_CUDA_KERNELS");
+    if (env == nullptr || *env == 0) return options;
+    for (absl::string_view item : absl::StrSplit(env, ',')) {
+      if (item == "attention=tensor_core") {
+        options.attention_kernel = CudaAttentionKernel::kTensorCore;
+      } else if (item == "attention=tiled") {
+        options.attention_kernel = CudaAttentionKernel::kTiled;
+      } else if (item == "attention=per_row") {
+        options.attention_kernel = CudaAttentionKernel::kPerRow;
+      } else if (item == "split_decode=0" || item == "split_decode=1") {
+        options.split_decode_attention = item.back() == '1';
+      } else if (item == "fused_gemv=0" || item == "fused_gemv=1") {
+        options.fused_gemv = item.back() == '1';
+      } else {
+        return absl::InvalidArgumentError(absl::StrCat("VLA_TEST_CUDA_KERNELS: '", item, "'"));
+      }
+    }
+    return options;
+  }
   static Pipelines* CreatePipelines() {
     auto* p = new Pipelines;
+    absl::StatusOr<CudaBackendOptions> kernels = KernelsFromEnv();
+    if (!kernels.ok()) {
+      p->error = kernels.status().ToString();
+      return p;
+    }
     const std::string dir = VLA_DEFAULT_MODEL_DIR;
     if (!std::filesystem::exists(std::filesystem::path(dir) / "config.json")) {
       p->error =
           absl::StrCat("the tiny model is missing at ", dir, ": build the vla_tiny_model target");
       return p;
     }
-    absl::StatusOr<std::unique_ptr<Backend>> cuda = MakeCudaBackend(0);
+    absl::StatusOr<std::unique_ptr<Backend>> cuda = MakeCudaBackend(0, *kernels);
     if (!cuda.ok()) {
       const std::string why = "MakeCudaBackend(0): " + cuda.status().ToString();
       if (absl::IsUnavailable(cuda.status())) {
@@ -232,8 +263,9 @@ class ModelTest : public ::testing::Test {
       }
       return p;
     }
-    absl::StatusOr<std::unique_ptr<Backend>> eager =
-        MakeCudaBackend(0, CudaBackendOptions{.max_graphs = 0});
+    CudaBackendOptions eager_options = *kernels;
+    eager_options.max_graphs = 0;
+    absl::StatusOr<std::unique_ptr<Backend>> eager = MakeCudaBackend(0, eager_options);
     if (!eager.ok()) {
       p->error = "MakeCudaBackend(0, max_graphs = 0): " + eager.status().ToString();
       return p;
