@@ -193,8 +193,11 @@ enum class CudaAttentionKernel {
 };
 
 struct CudaBackendOptions {
-  // GEMMs with M <= 8 on the skinny GEMV kernel (false: every GEMM on cuBLASLt; for comparison).
-  bool skinny_gemv = true;
+  // GEMMs with M <= skinny_gemv_max_rows (at most 8) on the skinny GEMV kernel, the rest on
+  // cuBLASLt; 0: every GEMM on cuBLASLt. On an H200 (2026-12-21, vla-kernel-bench) the skinny
+  // kernel matched or beat cuBLASLt at M = 1 and took twice its time at M = 8; M = 2-7 are not
+  // measured yet, so 8 (the measured serving configuration) stays the default until they are.
+  int skinny_gemv_max_rows = 8;
   // RmsNormMatMul / RmsNormGateUp with M <= 8 as one skinny kernel each (the norm in the
   // product's prologue, SiLU·mul in its epilogue) rather than norm, product and SiLU·mul apart.
   bool fused_gemv = true;

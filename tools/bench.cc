@@ -110,6 +110,9 @@ ABSL_FLAG(bool, cuda_measure_gemms, false,
 ABSL_FLAG(bool, cuda_fused_gemv, true,
           "decode RMSNorm + QKV and RMSNorm + gate/up + SiLU·mul as one skinny kernel each "
           "(CudaBackendOptions::fused_gemv; false: the ops apart, for comparison)");
+ABSL_FLAG(int, cuda_skinny_gemv_max_rows, 8,
+          "products of at most this many rows (<= 8) on the skinny GEMV kernel, the rest on "
+          "cuBLASLt; 0: all on cuBLASLt (CudaBackendOptions::skinny_gemv_max_rows)");
 ABSL_FLAG(bool, tiny, false, "the tiny model's shapes instead of OpenVLA-7B (CPU smoke runs)");
 ABSL_FLAG(std::string, json, "", "write the results as JSON to this path");
 ABSL_FLAG(uint64_t, seed, 1, "seed of the random weights");
@@ -849,6 +852,7 @@ std::variant<std::unique_ptr<Backend>, Failure> MakeBenchBackend(const std::stri
   options.split_decode_attention = absl::GetFlag(FLAGS_cuda_split_decode_attention);
   options.fused_gemv = absl::GetFlag(FLAGS_cuda_fused_gemv);
   options.measure_gemm_algorithms = absl::GetFlag(FLAGS_cuda_measure_gemms);
+  options.skinny_gemv_max_rows = absl::GetFlag(FLAGS_cuda_skinny_gemv_max_rows);
   const std::string kernel = absl::GetFlag(FLAGS_cuda_attention);
   if (kernel == "tensor_core") {
     options.attention_kernel = CudaAttentionKernel::kTensorCore;
@@ -933,6 +937,8 @@ nlohmann::json DescribeSetup(const std::string& command, const std::string& devi
       {"cuda_attention", device != "cpu" ? absl::GetFlag(FLAGS_cuda_attention) : "-"},
       {"cuda_fused_gemv", device != "cpu" && absl::GetFlag(FLAGS_cuda_fused_gemv)},
       {"cuda_measure_gemms", device != "cpu" && absl::GetFlag(FLAGS_cuda_measure_gemms)},
+      {"cuda_skinny_gemv_max_rows",
+       device != "cpu" ? absl::GetFlag(FLAGS_cuda_skinny_gemv_max_rows) : 0},
       {"card", card},
       {"model", absl::GetFlag(FLAGS_tiny) ? "tiny (tools/lib/tiny_model.h), random weights"
                                           : "OpenVLA-7B shapes, random weights on the backend"},

@@ -81,7 +81,7 @@ absl::Status MakeAlternatives(const std::string& device, Backends* bs) {
     *out = std::move(*b);
     return absl::OkStatus();
   };
-  absl::Status s = make({.skinny_gemv = false}, &bs->cublas_only);
+  absl::Status s = make({.skinny_gemv_max_rows = 0}, &bs->cublas_only);
   if (s.ok()) s = make({.split_decode_attention = false}, &bs->per_head_decode);
   if (s.ok()) s = make({.fused_gemv = false}, &bs->composed);
   if (s.ok()) s = make({.measure_gemm_algorithms = false}, &bs->heuristic_gemm);
@@ -182,7 +182,7 @@ absl::Status FusedDecodeProducts(Backends& bs, bool small, nlohmann::json& out) 
   for (Backend* b : {bs.fast, bs.composed.get()}) {
     if (b == nullptr) continue;
     const char* path = b == bs.fast ? "default (fused)" : "composed";
-    for (int64_t rows : {1, 8}) {
+    for (int64_t rows : {1, 2, 4, 8}) {
       auto x = RandomActivation(*b, rows, d, 9), g = b->RandomWeight(1, d, 1.f, 0.05f, 4);
       auto wqkv = b->RandomWeight(3 * d, d, 0.f, 0.02f, 7);
       auto wgu = b->RandomWeight(2 * m, d, 0.f, 0.02f, 8);
@@ -237,7 +237,7 @@ int main(int argc, char** argv) {
       {"qkv", 3 * d, d}, {"o", d, d}, {"gate_up", 2 * m, d}, {"down", d, m}, {"lm_head", vocab, d}};
 
   // Decode projections: weight bytes over time.
-  for (int64_t rows : {1, 8, 32}) {
+  for (int64_t rows : {1, 2, 4, 8, 32}) {
     for (const Projection& p : projections) {
       for (Backend* b : {&be, bs.cublas_only.get()}) {
         if (b == nullptr) continue;

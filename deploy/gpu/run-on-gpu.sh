@@ -252,6 +252,8 @@ ablation() {
     "without_split_decode_attention:1,8:--cuda_split_decode_attention=false"
     "without_fused_gemv:1,8:--cuda_fused_gemv=false"
     "with_measured_gemms:1,8:--cuda_measure_gemms=true"
+    "skinny_gemv_m1:1,8:--cuda_skinny_gemv_max_rows=1 --decode=greedy,verify"
+    "skinny_gemv_m4:1,8:--cuda_skinny_gemv_max_rows=4 --decode=greedy,verify"
     "without_cuda_graphs:1,8:--cuda_graphs=false")
   local v key batches flags rc=0
   for v in "${variants[@]}"; do

@@ -717,7 +717,7 @@ class CudaBackend final : public Backend {
     VLA_CHECK(x.cols() == w.cols() && y.rows() == x.rows() && y.cols() == w.rows());
     if (x.rows() == 0 || y.cols() == 0) return;
     MakeDeviceCurrent();
-    if (options_.skinny_gemv && x.rows() <= cuda::kMaxGemvRows &&
+    if (x.rows() <= SkinnyRows() &&
         cuda::GemvSupports(x.data(), x.stride(), w.data(), w.stride(), x.rows(), x.cols())) {
       if (!Launching()) return;
       KeepFirstError(cuda::Gemv(x.data(), x.stride(), w.data(), w.stride(),
@@ -727,6 +727,11 @@ class CudaBackend final : public Backend {
       return;
     }
     Gemm(x, w, bias, y, accumulate);
+  }
+
+  // The most rows a product may have to run on the skinny kernel (CudaBackendOptions).
+  int64_t SkinnyRows() const {
+    return std::clamp<int64_t>(options_.skinny_gemv_max_rows, 0, cuda::kMaxGemvRows);
   }
 
   // A temporary of a composed op; false (the failure kept for Synchronize) when none is left.
@@ -744,7 +749,7 @@ class CudaBackend final : public Backend {
   // allow it (CudaBackendOptions::fused_gemv); false: the caller composes the op.
   bool FusedGemv(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& y,
                  bool silu_pair) {
-    if (!options_.fused_gemv || !options_.skinny_gemv || x.rows() > cuda::kMaxGemvRows ||
+    if (!options_.fused_gemv || x.rows() > SkinnyRows() ||
         !norm_w.contiguous() || AlignmentOf(norm_w.data()) < 16 ||
         !cuda::GemvSupports(x.data(), x.stride(), w.data(), w.stride(), x.rows(), x.cols())) {
       return false;
