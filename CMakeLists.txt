@@ -18,6 +18,14 @@ list(APPEND CMAKE_MODULE_PATH ${CMAKE_SOURCE_DIR}/cmake)
 
 include(VlaDependencies)
 include(VlaSanitizers)  # VLA_SANITIZE, VLA_FUZZ
+include(VlaPrecompiledHeaders)  # vla_precompile_headers
+# lld where it is installed (deploy/install-deps.sh installs it): GNU ld took 4.0 s to link
+# vla_e2e_tests, lld 0.3 s, and CI links ~25 binaries in each of its three builds.
+include(CheckLinkerFlag)
+check_linker_flag(CXX "-fuse-ld=lld" VLA_HAVE_LLD)
+if(VLA_HAVE_LLD)
+  add_link_options($<$<LINK_LANGUAGE:CXX>:-fuse-ld=lld>)
+endif()
 
 # The embedded default model: vla-make-tiny-model writes it here; vla-server reads it when
 # --model is not given.

@@ -14,6 +14,7 @@ add_library(vla_client_lib STATIC
   policy_client.cc
   policy_compare.cc
   synthetic_episode.cc)
+vla_precompile_headers(vla_client_lib GRPC)
 target_include_directories(vla_client_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/..)
 target_link_libraries(vla_client_lib PUBLIC
   vla_proto

@@ -11,6 +11,7 @@ PACKAGES=(
   prometheus-cpp-dev
   libgtest-dev libgmock-dev
   clang libclang-rt-dev llvm  # tests/sanitize, tests/fuzz: sanitizer + libFuzzer runtimes, llvm-symbolizer
+  lld  # the linker of every build (CMakeLists.txt: 10x faster than GNU ld on the test binaries)
   opencv-doc  # examples/data/vtest.avi: the static-camera video of the e2e policy tests
   libsentencepiece-dev sentencepiece
   nlohmann-json3-dev

@@ -52,8 +52,12 @@ step "the Python environments, in the background: ${env_installers[*]:-none}"
 ENV_PID=$!
 # timeout passes the TERM on to the installer it runs.
 trap 'pkill -TERM -P "$ENV_PID" 2>/dev/null || true; kill "$ENV_PID" 2>/dev/null || true' EXIT
-step "deploy/build.sh (the container image's build stage runs the same script)"
-BUILD_DIR="$BUILD_DIR" JOBS="$JOBS" deploy/build.sh
+# With the sanitizers on, the unit test binaries they run in full are not built here too
+# (tests/CMakeLists.txt, VLA_UNIT_TESTS): CI's time goes to the builds.
+unit_tests=ON
+[[ "${VLA_SANITIZERS:-on}" == off ]] || unit_tests=OFF
+step "deploy/build.sh -DVLA_UNIT_TESTS=$unit_tests (the container image's build stage runs the same script)"
+BUILD_DIR="$BUILD_DIR" JOBS="$JOBS" deploy/build.sh -DVLA_UNIT_TESTS="$unit_tests"
 step "ctest"
 (cd "$BUILD_DIR" && timeout 1800 ctest --output-on-failure -j "$JOBS" --timeout 900)
 

@@ -3,6 +3,7 @@
 file(GLOB VLA_ENGINE_SRCS CONFIGURE_DEPENDS
   *.cc core/*.cc checkpoint/*.cc tokenizer/*.cc cpu/*.cc openvla/*.cc kv_cache/*.cc)
 add_library(vla_engine STATIC ${VLA_ENGINE_SRCS})
+vla_precompile_headers(vla_engine BASE)
 target_include_directories(vla_engine PUBLIC ${CMAKE_SOURCE_DIR})
 target_link_libraries(vla_engine
   PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span absl::time

@@ -3,6 +3,7 @@
 add_library(vla_server_lib STATIC
   auth.cc engine_worker.cc image_decoder.cc reply_dispatcher.cc metrics.cc policy_service.cc
   proto_convert.cc stream_reactor.cc)
+vla_precompile_headers(vla_server_lib GRPC)
 target_include_directories(vla_server_lib PUBLIC ${CMAKE_SOURCE_DIR})
 target_link_libraries(vla_server_lib
   PUBLIC vla_proto vla_episode vla_engine vla_selection vla_opencv PkgConfig::GRPCPP

@@ -3,15 +3,8 @@
 include(GoogleTest)
 
 # Build time (CI has 2 cores): the test code itself is compiled at -O1 (what it calls, the
-# libraries, keeps the build type's flags: a test's time is theirs), and the headers every test file
-# of a binary parses are precompiled once per binary. Together they halve the test binaries' compile
-# time, which was half of a clean build (tests/bench/ci-time-notes.md).
-set(VLA_TEST_PCH <gtest/gtest.h> <gmock/gmock.h> <algorithm> <chrono> <filesystem> <memory>
-    <optional> <string> <thread> <vector> <absl/status/status.h> <absl/status/statusor.h>
-    <absl/strings/str_cat.h>)
-# The binaries that link the gRPC client library parse gRPC's and the protocol's headers too.
-set(VLA_TEST_PCH_GRPC ${VLA_TEST_PCH} <grpcpp/grpcpp.h> <vla/v1/policy.grpc.pb.h>)
-
+# libraries, keeps the build type's flags: a test's time is theirs), with the headers its files
+# share precompiled once per binary (cmake/VlaPrecompiledHeaders.cmake).
 function(vla_add_gtest_dir name dir)
   file(GLOB srcs CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/*.cc)
   if(NOT srcs)
@@ -20,10 +13,10 @@ function(vla_add_gtest_dir name dir)
   add_executable(${name} ${srcs})
   target_link_libraries(${name} PRIVATE ${ARGN} GTest::gtest GTest::gtest_main GTest::gmock)
   target_compile_options(${name} PRIVATE -O1)
-  if("vla_client_lib" IN_LIST ARGN)
-    target_precompile_headers(${name} PRIVATE ${VLA_TEST_PCH_GRPC})
+  if("vla_client_lib" IN_LIST ARGN OR "vla_http_lib" IN_LIST ARGN)
+    vla_precompile_headers(${name} TEST_GRPC)
   else()
-    target_precompile_headers(${name} PRIVATE ${VLA_TEST_PCH})
+    vla_precompile_headers(${name} TEST)
   endif()
   target_compile_definitions(${name} PRIVATE
     VLA_SOURCE_DIR="${CMAKE_SOURCE_DIR}" VLA_BINARY_DIR="${CMAKE_BINARY_DIR}"
@@ -31,8 +24,20 @@ function(vla_add_gtest_dir name dir)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600 LABELS ${name})
 endfunction()
 
+# VLA_UNIT_TESTS=OFF leaves out the binaries that a CPU-only CI runs in full in its ASan build
+# instead (tests/sanitize/run.sh asan: selection, tools, server, clients, server/http) and the
+# CUDA op tests (they skip without a GPU; deploy/gpu/prepare.sh builds its own). deploy/test.sh's
+# release build does so, to keep CI within its time; the engine, golden, episode and e2e binaries
+# stay (the golden regeneration, ReuseExactnessTest and the heavy e2e suites run only there).
+option(VLA_UNIT_TESTS "Build every unit test binary (OFF: only those the ASan run lacks)" ON)
+macro(vla_add_unit_gtest_dir)
+  if(VLA_UNIT_TESTS)
+    vla_add_gtest_dir(${ARGN})
+  endif()
+endmacro()
+
 # One binary per module, its tests in tests/<module>/ (fixtures shared by several: tests/common).
-vla_add_gtest_dir(vla_selection_tests selection vla_selection)
+vla_add_unit_gtest_dir(vla_selection_tests selection vla_selection)
 # PkgConfig::SENTENCEPIECE first: VLA_SENTENCEPIECE_FIRST in cmake/VlaDependencies.cmake.
 set(VLA_ENGINE_TEST_LIBS PkgConfig::SENTENCEPIECE vla_engine vla_selection
     nlohmann_json::nlohmann_json)
@@ -40,15 +45,15 @@ if(TARGET vla_tools_lib)
   list(APPEND VLA_ENGINE_TEST_LIBS vla_tools_lib)
 endif()
 vla_add_gtest_dir(vla_engine_tests engine ${VLA_ENGINE_TEST_LIBS})
-vla_add_gtest_dir(vla_ops_tests engine/ops vla_engine)  # the Backend's ops (CUDA vs CPU)
-vla_add_gtest_dir(vla_tools_tests tools ${VLA_ENGINE_TEST_LIBS})
+vla_add_unit_gtest_dir(vla_ops_tests engine/ops vla_engine)  # the Backend's ops (CUDA vs CPU)
+vla_add_unit_gtest_dir(vla_tools_tests tools ${VLA_ENGINE_TEST_LIBS})
 vla_add_gtest_dir(vla_golden_tests golden vla_engine nlohmann_json::nlohmann_json)
 if(VLA_BUILD_SERVER)
   vla_add_gtest_dir(vla_episode_tests episode vla_episode vla_client_lib)
-  vla_add_gtest_dir(vla_server_tests server vla_server_lib vla_client_lib)
-  vla_add_gtest_dir(vla_clients_tests clients vla_client_lib)
+  vla_add_unit_gtest_dir(vla_server_tests server vla_server_lib vla_client_lib)
+  vla_add_unit_gtest_dir(vla_clients_tests clients vla_client_lib)
   vla_add_gtest_dir(vla_e2e_tests e2e vla_client_lib)
-  vla_add_gtest_dir(vla_http_tests server/http vla_http_lib vla_client_lib)
+  vla_add_unit_gtest_dir(vla_http_tests server/http vla_http_lib vla_client_lib)
   add_subdirectory(deploy)  # deploy_tests: deploy/ against the staged server and a real Prometheus
   if(TARGET vla_e2e_tests)
     add_dependencies(vla_e2e_tests vla-server vla-client vla-loadgen vla_tiny_model)

@@ -3,6 +3,7 @@
 add_library(vla_http_lib STATIC
   act_request.cc act_sessions.cc client_episode.cc json_numpy.cc msgpack_numpy.cc nd_array.cc
   openpi_protocol.cc server.cc)
+vla_precompile_headers(vla_http_lib GRPC)
 target_include_directories(vla_http_lib PUBLIC ${CMAKE_SOURCE_DIR})
 target_link_libraries(vla_http_lib
   PUBLIC vla_server_lib Boost::headers msgpackc-cxx nlohmann_json::nlohmann_json
