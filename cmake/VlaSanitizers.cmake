@@ -2,7 +2,8 @@
 #
 # VLA_SANITIZE: a -fsanitize= list applied to every target of the build, e.g.
 #   "address,undefined" or "thread". Any report is fatal (-fno-sanitize-recover=all), code is
-#   built -O1 -g with frame pointers so reports have usable stacks. Third-party libraries
+#   built -O0 -g (-O1 where vla_sanitizer_optimize says) with frame pointers so reports have
+#   usable stacks. Third-party libraries
 #   (Debian's gRPC, protobuf, Abseil, OpenCV, OpenBLAS) are not instrumented.
 # VLA_FUZZ: clang only. Adds libFuzzer coverage instrumentation (-fsanitize=fuzzer-no-link) to
 #   the sources cmake/fuzz_coverage_allowlist.txt names and builds the fuzz targets of
@@ -21,10 +22,21 @@ if(VLA_SANITIZE)
     message(FATAL_ERROR "VLA_SANITIZE: thread and address cannot be combined")
   endif()
   add_compile_options(-fsanitize=${VLA_SANITIZE} -fno-sanitize-recover=all
-                      -fno-omit-frame-pointer -O1 -g)
+                      -fno-omit-frame-pointer -O0 -g)
   add_link_options(-fsanitize=${VLA_SANITIZE})
   message(STATUS "VLA: sanitizers ${VLA_SANITIZE}")
 endif()
+
+# vla_sanitizer_optimize(TARGET): TARGET's own code at -O1 in the sanitizer builds (the rest is
+# -O0). For the code whose speed the tests feel or that the fuzzers run: the engine (every model
+# step of the tests), selection and proto (request parsing, fuzzed). Everything else, mostly
+# gRPC, Beast and GoogleTest templates, compiles at -O0 in a fraction of the time (-O1 -g took
+# clang ~9 minutes for server/http/server.cc alone; tests/bench/ci-time-notes.md).
+function(vla_sanitizer_optimize target)
+  if(VLA_SANITIZE OR VLA_FUZZ)
+    target_compile_options(${target} PRIVATE -O1)
+  endif()
+endfunction()
 
 if(VLA_FUZZ)
   if(NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")

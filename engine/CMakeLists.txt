@@ -3,6 +3,7 @@
 file(GLOB VLA_ENGINE_SRCS CONFIGURE_DEPENDS
   *.cc core/*.cc checkpoint/*.cc tokenizer/*.cc cpu/*.cc openvla/*.cc kv_cache/*.cc)
 add_library(vla_engine STATIC ${VLA_ENGINE_SRCS})
+vla_sanitizer_optimize(vla_engine)
 vla_precompile_headers(vla_engine BASE)
 target_include_directories(vla_engine PUBLIC ${CMAKE_SOURCE_DIR})
 target_link_libraries(vla_engine

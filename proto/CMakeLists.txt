@@ -40,6 +40,7 @@ endforeach()
 # vla/v1/request_parsing.h: the server's request parsing (why: that header); the generated
 # policy.grpc.pb.h includes it (grpc_opts above).
 add_library(vla_proto STATIC ${VLA_PROTO_SRCS} ${VLA_PROTO_HDRS} vla/v1/request_parsing.cc)
+vla_sanitizer_optimize(vla_proto)
 target_include_directories(vla_proto PUBLIC ${VLA_PROTO_OUT} ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(vla_proto PUBLIC protobuf::libprotobuf PkgConfig::GRPCPP)
 # Generated code is not ours to lint.

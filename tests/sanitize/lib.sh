@@ -1,5 +1,5 @@
 # Sourced by tests/sanitize/run.sh and tests/fuzz/run.sh (from the repository root).
-# vla_sanitizer_configure DIR MODE: configures DIR as a clang, CPU-only, -O1 -g sanitizer build
+# vla_sanitizer_configure DIR MODE: configures DIR as a clang, CPU-only, -O0 -g sanitizer build
 # (cmake/VlaSanitizers.cmake). MODE asan: AddressSanitizer + UndefinedBehaviorSanitizer and the
 # libFuzzer targets (the fuzz run reuses the ASan build); tsan: ThreadSanitizer.
 vla_sanitizer_configure() {

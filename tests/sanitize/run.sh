@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Runs tests under sanitizers: a clang, CPU-only, -O1 -g build (cmake/VlaSanitizers.cmake) of
-# only the test targets and the binaries the e2e tests spawn, then ctest on them. Every report
+# Runs tests under sanitizers: a clang, CPU-only, -O0 -g build (cmake/VlaSanitizers.cmake; the
+# engine, selection and proto at -O1) of only the test targets and the binaries the e2e tests
+# spawn, then ctest on them. Every report
 # fails its test: a report in a spawned vla-server ends that server (halt_on_error), and LSan
 # turns a leak into a non-zero exit that the e2e tests check.
 #
@@ -22,8 +23,9 @@
 #         those from a real race in code that runs under a gRPC callback, so the e2e suites run
 #         under ASan only; the selection, engine and golden tests run on one thread.
 # E2E_SUITES (asan): the e2e suites of the server's own paths (unary and streaming RPCs,
-#   errors, retries, metrics, TLS and tokens, session metadata, malformed requests, --help).
-#   Left out, because a step costs 10-15x more CPU under a sanitizer: the suites that only
+#   errors, retries, metrics, TLS and tokens, session metadata, malformed requests, a lost
+#   device) but the --help of every binary (the tools are not built here; the plain build runs
+#   it). Left out, because a step costs 10-15x more CPU under a sanitizer: the suites that only
 #   multiply steps over those same paths (every policy's episode, 8-64 concurrent loadgen
 #   sessions, farms, overlays, nginx replicas); they run in the plain build's ctest.
 # JOBS: build and ctest parallelism (default: nproc).
@@ -42,7 +44,7 @@ case $mode in
     targets=(vla_selection_tests vla_engine_tests vla_tools_tests vla_golden_tests vla_episode_tests
              vla_server_tests vla_http_tests vla_clients_tests vla_e2e_tests vla_tiny_model)
     runs=("vla_selection_tests|vla_engine_tests|vla_tools_tests|vla_golden_tests|vla_episode_tests|vla_server_tests|vla_http_tests|vla_clients_tests . ^ReuseExactnessTest\\."
-          "vla_e2e_tests $E2E_SUITES")
+          "vla_e2e_tests $E2E_SUITES ^HardeningE2eTest\\.HelpOfEveryBinaryListsItsOwnFlags$")
     ;;
   tsan)
     targets=(vla_server_tests vla_tiny_model)
