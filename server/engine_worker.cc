@@ -31,6 +31,17 @@ absl::StatusOr<FaultInjection> ParseFaultInjection(absl::string_view spec) {
       "fault injection '", spec, "': the fault is device_lost or out_of_memory (KIND[@STEPS])"));
 }
 
+namespace {
+
+// What a job gets once the device is lost (`cause`: the first lost-device error, where known).
+absl::Status NoLongerServing(absl::string_view cause) {
+  return DeviceLostError(absl::StrCat("the device of this server failed",
+                                      cause.empty() ? "" : absl::StrCat(" (", cause, ")"),
+                                      "; it no longer serves"));
+}
+
+}  // namespace
+
 struct EngineWorker::Job {
   enum Kind { kStart, kStep, kEnd } kind;
   EpisodeConfig config;           // kStart
@@ -61,6 +72,7 @@ EngineWorker::EngineWorker(WorkerOptions options, std::unique_ptr<openvla::Pipel
       replies_(std::make_unique<ReplyDispatcher>(options.reply_thread)),
       pipeline_(std::move(pipeline)),
       metrics_(metrics),
+      pending_fault_(options.inject_fault),
       episodes_({options.session_ttl, options.max_sessions, options.remembered_sessions},
                 pipeline_.get()) {}
 
@@ -83,7 +95,7 @@ void EngineWorker::Stop() {
 
 void EngineWorker::Enqueue(std::unique_ptr<Job> job) {
   if (device_lost_) {
-    job->Fail(DeviceLostError("the device of this server failed; it no longer serves"));
+    job->Fail(NoLongerServing(""));
     return;
   }
   {
@@ -180,10 +192,7 @@ void EngineWorker::Process(std::deque<std::unique_ptr<Job>>& jobs) {
     }
     if (!batch.empty()) RunSteps(batch);
   }
-  for (const auto& job : jobs) {  // left when the device was lost
-    job->Fail(DeviceLostError(absl::StrCat("the device of this server failed (",
-                                           lost_status_.message(), "); it no longer serves")));
-  }
+  for (const auto& job : jobs) job->Fail(NoLongerServing(lost_status_.message()));  // lost
   jobs.clear();
   UpdateGauges();
 }
@@ -208,11 +217,11 @@ void EngineWorker::CheckDevice(const absl::Status& status) {
 }
 
 void EngineWorker::MaybeInjectFault() {
-  if (!options_.inject_fault || step_batches_ < options_.inject_fault->after_steps) return;
-  const absl::Status s = pipeline_->model().backend()->InjectFault(options_.inject_fault->fault);
+  if (!pending_fault_ || step_batches_ < pending_fault_->after_steps) return;
+  const absl::Status s = pipeline_->model().backend()->InjectFault(pending_fault_->fault);
   std::fprintf(stderr, "vla-server: fault injected after %d step batches: %s\n", step_batches_,
                s.ToString().c_str());
-  options_.inject_fault.reset();
+  pending_fault_.reset();
 }
 
 void EngineWorker::RunStart(Job& job) {

@@ -123,9 +123,10 @@ class EngineWorker {
   std::deque<std::unique_ptr<Job>> queue_;
   bool stopping_ = false;
   std::atomic<bool> device_lost_{false};
-  absl::Status lost_status_;  // the first lost-device error; engine thread only
-  std::function<void()> on_device_lost_;  // guarded by mu_
-  int step_batches_ = 0;      // Step batches run (for inject_fault)
+  absl::Status lost_status_;                     // the first lost-device error; engine thread only
+  std::function<void()> on_device_lost_;         // guarded by mu_
+  std::optional<FaultInjection> pending_fault_;  // options.inject_fault until injected
+  int step_batches_ = 0;                         // Step batches run (for pending_fault_)
   std::thread thread_;
   episode::Episodes episodes_;  // engine-thread state
 };

@@ -149,8 +149,7 @@ absl::StatusOr<vla::server::WorkerOptions> WorkerOptionsFromFlags(
     vla::selection::PolicyKind default_policy) {
   vla::server::WorkerOptions options;
   if (const std::string fault = absl::GetFlag(FLAGS_debug_inject_fault); !fault.empty()) {
-    absl::StatusOr<vla::server::FaultInjection> injection =
-        vla::server::ParseFaultInjection(fault);
+    absl::StatusOr<vla::server::FaultInjection> injection = vla::server::ParseFaultInjection(fault);
     if (!injection.ok()) return injection.status();
     options.inject_fault = *injection;
   }
@@ -289,12 +288,14 @@ int main(int argc, char** argv) {
   auto http = StartHttpServer(&worker, &metrics, service_options, tls_files, &http_addrs);
   if (!http.ok()) return Fail(http.status());
   PrintHttpBanner(http_addrs);
+  // Health NOT_SERVING on both ports: when draining, and at once when the device is lost.
   grpc::Server* grpc_server = server->get();
   vla::server::http::HttpServer* http_server = http->get();
-  worker.OnDeviceLost([grpc_server, http_server] {
+  const auto stop_serving = [grpc_server, http_server] {
     grpc_server->GetHealthCheckService()->SetServingStatus(false);
     if (http_server != nullptr) http_server->SetServing(false);
-  });
+  };
+  worker.OnDeviceLost(stop_serving);
   WriteReadyFile(grpc_addr, metrics, http_addrs);
   while (!g_stop && !worker.device_lost()) {
     std::this_thread::sleep_for(std::chrono::milliseconds(100));
@@ -302,10 +303,13 @@ int main(int argc, char** argv) {
   // A lost device (a sticky CUDA error) cannot recover in this process: stop serving (health
   // NOT_SERVING, every call UNAVAILABLE) and exit non-zero so that the supervisor restarts it.
   const bool device_lost = worker.device_lost();
-  std::fprintf(stderr, "vla-server: %s\n",
-               device_lost ? "the device is lost: not serving, exiting with status 3" : "draining");
-  (*server)->GetHealthCheckService()->SetServingStatus(false);
-  if (*http) (*http)->SetServing(false);
+  if (device_lost) {
+    std::fprintf(stderr, "vla-server: the device is lost: not serving, exiting with status %d\n",
+                 kExitDeviceLost);
+  } else {
+    std::fprintf(stderr, "vla-server: draining\n");
+  }
+  stop_serving();
   worker.Stop();               // queued jobs finish; new ones get UNAVAILABLE
   if (*http) (*http)->Stop();  // after the worker: its callbacks post to the HTTP threads
   (*server)->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));

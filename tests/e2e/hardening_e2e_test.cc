@@ -9,6 +9,7 @@
 #include <gmock/gmock.h>
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
+#include <sys/wait.h>
 
 #include <chrono>
 #include <filesystem>
@@ -16,8 +17,6 @@
 #include <string>
 #include <thread>
 #include <vector>
-
-#include <sys/wait.h>
 
 #include "absl/strings/str_cat.h"
 #include "clients/synthetic_episode.h"
@@ -35,9 +34,9 @@ using vla::testing::TestServer;
 namespace pb = vla::v1;
 
 // Not UTF-8, each for a different reason.
-const std::string kStrayByte = "\xff\xfe";              // bytes that never occur in UTF-8
-const std::string kOverlong = "pick \xc0\xaf up";        // an overlong "/"
-const std::string kSurrogate = "id-\xed\xa0\x80";        // U+D800, a UTF-16 surrogate
+const std::string kStrayByte = "\xff\xfe";                  // bytes that never occur in UTF-8
+const std::string kOverlong = "pick \xc0\xaf up";           // an overlong "/"
+const std::string kSurrogate = "id-\xed\xa0\x80";           // U+D800, a UTF-16 surrogate
 const std::string kTruncated = "open the drawer \xe2\x82";  // a cut 3-byte sequence
 
 pb::Image Frame(int step) {
@@ -121,13 +120,13 @@ class HardeningE2eTest : public ::testing::Test {
   std::unique_ptr<pb::PolicyService::Stub> stub_;
 };
 
-#define EXPECT_INVALID_UTF8(status_expr, field)                                        \
-  do {                                                                                 \
-    const grpc::Status s_ = (status_expr);                                             \
-    EXPECT_EQ(s_.error_code(), grpc::StatusCode::INVALID_ARGUMENT)                     \
+#define EXPECT_INVALID_UTF8(status_expr, field)                                            \
+  do {                                                                                     \
+    const grpc::Status s_ = (status_expr);                                                 \
+    EXPECT_EQ(s_.error_code(), grpc::StatusCode::INVALID_ARGUMENT)                         \
         << #status_expr << ": " << s_.error_code() << " \"" << s_.error_message() << "\""; \
-    EXPECT_THAT(s_.error_message(), HasSubstr(absl::StrCat(field, ": not valid UTF-8"))) \
-        << #status_expr;                                                               \
+    EXPECT_THAT(s_.error_message(), HasSubstr(absl::StrCat(field, ": not valid UTF-8")))   \
+        << #status_expr;                                                                   \
   } while (0)
 
 TEST_F(HardeningE2eTest, StringFieldsThatAreNotUtf8AnswerInvalidArgumentNamingTheField) {
@@ -238,9 +237,7 @@ TEST_F(HardeningE2eTest, ALostDeviceAnswersUnavailableAndTheServerExitsForAResta
   EXPECT_TRUE(WIFEXITED(*status) && WEXITSTATUS(*status) == 3)
       << vla::testing::DescribeWaitStatus(*status) << server_->Log();
   EXPECT_THAT(server_->Log(), HasSubstr("the device is lost"));
-  if (HasFailure()) std::cerr << server_->Log() << "\n";
-  server_.reset();
-}
+}  // TearDown: the server has exited (nothing to stop); its log is printed on a failure
 
 // A full device (the next allocation fails, injected before the first job): that StartEpisode
 // answers RESOURCE_EXHAUSTED, the next one succeeds and steps, and the server stays up.
