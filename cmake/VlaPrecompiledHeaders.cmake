@@ -1,10 +1,10 @@
 # Precompiled headers: the headers most files of a target parse, compiled once per target.
 #
 # CI builds the project three times on two cores (the release build, the ASan and the TSan
-# builds), and parsing GoogleTest, gRPC, protobuf's generated code, Abseil and nlohmann/json
-# took 10-15 s of every file that includes them, more than compiling the file's own code in
-# most tests (tests/bench/ci-time-notes.md). C++ sources only (the CUDA files of vla_engine are
-# compiled by nvcc without them).
+# builds), and parsing GoogleTest, gRPC, the service's generated code, Abseil and nlohmann/json
+# alone took 14 s of every file that includes them (a file of just those includes at -O3;
+# tests/bench/ci-time-notes.md). C++ sources only (the CUDA files of vla_engine are compiled by
+# nvcc without them).
 #
 # vla_precompile_headers(TARGET SET): SET is one of
 #   BASE  the standard containers and Abseil's status and string helpers

@@ -31,7 +31,7 @@ endif()
 # -O0). For the code whose speed the tests feel or that the fuzzers run: the engine (every model
 # step of the tests), selection and proto (request parsing, fuzzed). Everything else, mostly
 # gRPC, Beast and GoogleTest templates, compiles at -O0 in a fraction of the time (-O1 -g took
-# clang ~9 minutes for server/http/server.cc alone; tests/bench/ci-time-notes.md).
+# clang 7-10 minutes for server/http/server.cc alone; tests/bench/ci-time-notes.md).
 function(vla_sanitizer_optimize target)
   if(VLA_SANITIZE OR VLA_FUZZ)
     target_compile_options(${target} PRIVATE -O1)

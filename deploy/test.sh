@@ -68,10 +68,10 @@ step "ctest"
 # committed seeds; TSan over the engine worker's threaded tests (tests/sanitize/run.sh says what
 # runs where and why). Any report fails. VLA_SANITIZERS=on (default) | off.
 # Bounds: at least twice a step's time on an idle machine. Measured on the 2-core dev machine
-# (2026-12-21, tests/bench/ci-time-notes.md): release build 12-14 min, ctest 5 min, the ASan
-# build ≈ 13 min (bounded by VLA_SANITIZE_BUILD_TIMEOUT_S, default 50 min, in
-# tests/sanitize/run.sh) and its tests ≈ 5, fuzz 2.5 min, TSan 7.5 min, the Python client 0.6 min,
-# the transport tests 3 min, the golden regeneration 1 min.
+# (2026-12-21, tests/bench/ci-time-notes.md; 48 min in all): release build 12-14 min, ctest
+# 5 min, the ASan build 12 min (bounded by VLA_SANITIZE_BUILD_TIMEOUT_S, default 50 min, in
+# tests/sanitize/run.sh) and its tests 5, fuzz 2.3 min, TSan 4.8 min, the Python client 0.4
+# min, the transport tests 2-3 min, the golden regeneration 0.6 min.
 if [[ "${VLA_SANITIZERS:-on}" == off ]]; then
   step "sanitizer and fuzz runs skipped (VLA_SANITIZERS=off)"
 else
