@@ -17,6 +17,8 @@
 #             baseline of every change, measured in the same run (bench.json "ablation")
 #   anchor  python3 tests/bench/torch_anchor.py (timm + transformers, dynamic and static cache)
 #   episode vla-server --device=cuda on the embedded tiny model + vla-client episode --json
+#   device_fault  vla-server --debug_inject_fault=device_lost@2: UNAVAILABLE, exit status 3
+#   profile ncu: every kernel's duration in one eager batch-1 step, grouped (tests/bench/ncu_summary.py)
 #   sanitizer  compute-sanitizer (memcheck) on vla_ops_tests, then on vla_golden_tests if time
 #              is left; meanwhile the CPU-side unit/selection/server/e2e tests run normally
 #
@@ -254,7 +256,9 @@ ablation() {
     "with_measured_gemms:1,8:--cuda_measure_gemms=true"
     "skinny_gemv_m1:1,8:--cuda_skinny_gemv_max_rows=1 --decode=greedy,verify"
     "skinny_gemv_m4:1,8:--cuda_skinny_gemv_max_rows=4 --decode=greedy,verify"
-    "without_cuda_graphs:1,8:--cuda_graphs=false")
+    "without_cuda_graphs:1,8:--cuda_graphs=false"
+    "reuse_fixed_37:1,8:--reuse=fixed:0.37"
+    "infoentropy_measured_gemms:8:--reuse=infoentropy --cuda_measure_gemms=true")
   local v key batches flags rc=0
   for v in "${variants[@]}"; do
     key=${v%%:*}; batches=${v#*:}; batches=${batches%%:*}; flags=${v##*:}
@@ -314,6 +318,59 @@ PY
 }
 export -f episode
 run_step episode 60 episode
+
+# --- a lost device, once on the GPU: the server answers UNAVAILABLE and exits 3 ---------------------
+device_fault() {
+  local ready="$WORK/fault_ready.json" pid addr status
+  LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$BIN/vla-server" \
+    --device="${SERVER_DEVICE:-cuda}" --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 \
+    --debug_inject_fault=device_lost@2 --ready_file="$ready" >"$WORK/fault_server.log" 2>&1 &
+  pid=$!
+  for _ in $(seq 1 120); do
+    [[ -f "$ready" ]] && break
+    kill -0 "$pid" 2>/dev/null || break
+    sleep 0.5
+  done
+  if [[ ! -f "$ready" ]]; then
+    echo "server did not become ready"; cat "$WORK/fault_server.log"; kill -9 "$pid" 2>/dev/null; return 1
+  fi
+  addr=$(sed -n 's/.*"grpc": "\([^"]*\)".*/\1/p' "$ready")
+  vrun "$BIN/vla-client" --server="$addr" episode --steps=6 --frames=synthetic \
+    --instruction="pick up the black bowl" --unnorm_key=bridge_orig 2>&1 | tail -n 12
+  echo "client rc=${PIPESTATUS[0]} (expected non-zero: UNAVAILABLE from the third Step on)"
+  for _ in $(seq 1 40); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
+  if kill -0 "$pid" 2>/dev/null; then
+    echo "server still running 20 s after the lost device: killed"; kill -9 "$pid"; return 1
+  fi
+  wait "$pid"; status=$?
+  echo "server exit status $status (expected 3)"
+  echo "--- server log"; tail -n 20 "$WORK/fault_server.log"
+  ((status == 3))
+}
+export -f device_fault
+run_step device_fault 40 device_fault
+
+# --- where the device time of one batch-1 step goes: Nsight Compute's duration of every kernel ---
+# Eager (no graphs) so each kernel is its own launch; the weights' RandomFill kernels are left out
+# by name; one untimed-warmup step (--warmup=0 --steps=1): the first launch of each product pays
+# cuBLASLt's host-side planning, never kernel time.
+profile() {
+  local ncu
+  ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda/bin/ncu 2>/dev/null | head -n 1)
+  [[ -n "$ncu" ]] || { echo "ncu not found"; return 1; }
+  LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$ncu" --clock-control none \
+    --cache-control none --metrics gpu__time_duration.sum --csv --page raw \
+    --kernel-name 'regex:^(?!.*RandomFill)' --launch-count "${PROFILE_KERNELS:-4000}" \
+    "$BIN/vla-bench" --device=cuda --batch=1 --steps=1 --warmup=0 --reuse=none --decode=greedy \
+    --cuda_graphs=false --json="$WORK/profile_bench.json" >"$WORK/ncu.csv" 2>"$WORK/ncu.err"
+  local rc=$?
+  tail -n 5 "$WORK/ncu.err"
+  python3 tests/bench/ncu_summary.py "$WORK/ncu.csv" --top 50 || rc=1
+  return $rc
+}
+export -f profile
+run_step profile 100 profile
+sed -n '/^ncu: /,$p' "$WORK/logs/profile.log" >>"$SUMMARY"
 
 # --- compute-sanitizer, with the CPU-side tests alongside ----------------------------------------
 cpu_tests() {
