@@ -194,12 +194,14 @@ enum class CudaAttentionKernel {
 
 struct CudaBackendOptions {
   // GEMMs with M <= skinny_gemv_max_rows (at most 8) on the skinny GEMV kernel, the rest on
-  // cuBLASLt; 0: every GEMM on cuBLASLt. On an H200 (2026-12-21, vla-kernel-bench) the skinny
-  // kernel matched or beat cuBLASLt at M = 1 and took twice its time at M = 8; M = 2-7 are not
-  // measured yet, so 8 (the measured serving configuration) stays the default until they are.
-  int skinny_gemv_max_rows = 8;
-  // RmsNormMatMul / RmsNormGateUp with M <= 8 as one skinny kernel each (the norm in the
-  // product's prologue, SiLU·mul in its epilogue) rather than norm, product and SiLU·mul apart.
+  // cuBLASLt; 0: every GEMM on cuBLASLt. Measured on an H100 (2026-12-21, vla-kernel-bench: one
+  // layer's four decode products, the norms fused where the skinny kernel runs, skinny vs
+  // cuBLASLt): M = 1 151 vs 171 us, M = 2 151 vs 179, M = 4 182 vs 185, M = 8 292 vs 234; batch-8
+  // greedy step 131.8 ms with 4, 152.9 ms with 8. So 4, the last size where the skinny kernel wins.
+  int skinny_gemv_max_rows = 4;
+  // RmsNormMatMul / RmsNormGateUp with M <= skinny_gemv_max_rows as one skinny kernel each (the
+  // norm in the product's prologue, SiLU·mul in its epilogue) rather than norm, product and
+  // SiLU·mul apart.
   bool fused_gemv = true;
   // Graph scopes (Backend::BeginGraph) captured as CUDA graphs, at most this many kept (LRU);
   // 0 turns them off (every scope returns false).

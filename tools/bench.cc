@@ -110,7 +110,7 @@ ABSL_FLAG(bool, cuda_measure_gemms, false,
 ABSL_FLAG(bool, cuda_fused_gemv, true,
           "decode RMSNorm + QKV and RMSNorm + gate/up + SiLU·mul as one skinny kernel each "
           "(CudaBackendOptions::fused_gemv; false: the ops apart, for comparison)");
-ABSL_FLAG(int, cuda_skinny_gemv_max_rows, 8,
+ABSL_FLAG(int, cuda_skinny_gemv_max_rows, 4,
           "products of at most this many rows (<= 8) on the skinny GEMV kernel, the rest on "
           "cuBLASLt; 0: all on cuBLASLt (CudaBackendOptions::skinny_gemv_max_rows)");
 ABSL_FLAG(bool, tiny, false, "the tiny model's shapes instead of OpenVLA-7B (CPU smoke runs)");

@@ -228,8 +228,8 @@ run_step bench 170 bench_with_fallback
 bench_variant() {
   local key=$1 batches=$2
   shift 2
-  vrun "$BIN/vla-bench" --device=cuda --batch="$batches" --steps="$BENCH_STEPS" --warmup=3 \
-    --reuse=none --decode=greedy "$@" --json="$WORK/$key.json" || return $?
+  vrun "${VARIANT_BIN:-$BIN/vla-bench}" --device=cuda --batch="$batches" --steps="$BENCH_STEPS" \
+    --warmup=3 --reuse=none --decode=greedy "$@" --json="$WORK/$key.json" || return $?
   python3 - "$OUT/bench.json" "$WORK/$key.json" "$key" <<'PY'
 import json, sys
 main_path, variant_path, key = sys.argv[1], sys.argv[2], sys.argv[3]
@@ -259,11 +259,19 @@ ablation() {
     "without_cuda_graphs:1,8:--cuda_graphs=false"
     "reuse_fixed_37:1,8:--reuse=fixed:0.37"
     "infoentropy_measured_gemms:8:--reuse=infoentropy --cuda_measure_gemms=true")
-  local v key batches flags rc=0
+  # The previous bundle's vla-bench (build-gpu/bin/vla-bench-base, when prepare.sh was given
+  # one): the landed baseline of this bundle's changes, in the same call.
+  if [[ -x "$BIN/vla-bench-base" ]]; then
+    variants=("base_binary:1,8,32:" "base_binary_verify:1,8:--decode=verify" "${variants[@]}")
+  fi
+  local v key rest batches flags rc=0 bin
   for v in "${variants[@]}"; do
-    key=${v%%:*}; batches=${v#*:}; batches=${batches%%:*}; flags=${v##*:}
+    # KEY:BATCHES:FLAGS (the flags may hold colons, e.g. --reuse=fixed:0.37)
+    key=${v%%:*}; rest=${v#*:}; batches=${rest%%:*}; flags=${rest#*:}
+    bin=""
+    [[ "$key" == base_binary* ]] && bin="$BIN/vla-bench-base"
     # shellcheck disable=SC2086
-    bench_variant "ablation_$key" "$batches" $flags || rc=1
+    VARIANT_BIN=$bin bench_variant "ablation_$key" "$batches" $flags || rc=1
   done
   return $rc
 }

@@ -111,6 +111,7 @@ class CudaBackend final : public Backend {
     if (dev_ring_ != nullptr) cudaFree(dev_ring_);
     if (workspace_ != nullptr) cudaFree(workspace_);
     if (decode_partials_ != nullptr) cudaFree(decode_partials_);
+    if (decode_counts_ != nullptr) cudaFree(decode_counts_);
   }
 
   Device device() const override { return Device::kCuda; }
@@ -455,7 +456,7 @@ class CudaBackend final : public Backend {
           cuda::DecodeAttentionSplit(
               q.data(), q.stride(), k_new.data(), k_new.stride(), v_new.data(), v_new.stride(), d,
               static_cast<int>(B), s.num_heads, s.num_kv_heads, s.head_dim, s.scale, s.rope_theta,
-              splits, decode_partials_, out.data(), out.stride(), ctx_->stream),
+              splits, decode_partials_, decode_counts_, out.data(), out.stride(), ctx_->stream),
           "DecodeAttention (split over keys)");
       return;
     }
@@ -591,6 +592,11 @@ class CudaBackend final : public Backend {
       decode_partials_floats_ = int64_t{4} * sm_count_ * (cuda::kMaxHeadDim + 2);
       RETURN_IF_ERROR(VLA_CUDA_STATUS(cudaMalloc(reinterpret_cast<void**>(&decode_partials_),
                                                  decode_partials_floats_ * sizeof(float))));
+      // One count per (row, head) of < 2·SMs, zero before the first launch (kernels.h).
+      RETURN_IF_ERROR(VLA_CUDA_STATUS(
+          cudaMalloc(reinterpret_cast<void**>(&decode_counts_), 2 * sm_count_ * sizeof(unsigned))));
+      RETURN_IF_ERROR(
+          VLA_CUDA_STATUS(cudaMemset(decode_counts_, 0, 2 * sm_count_ * sizeof(unsigned))));
     }
     if (cublasLtCreate(&lt_) != CUBLAS_STATUS_SUCCESS) {
       return absl::InternalError("cublasLtCreate failed");
@@ -800,6 +806,7 @@ class CudaBackend final : public Backend {
   // stream orders every DecodeAttention's write before the next one's read).
   float* decode_partials_ = nullptr;
   int64_t decode_partials_floats_ = 0;
+  unsigned* decode_counts_ = nullptr;  // [2·SMs]: the splits' merge counts (kernels.h)
   uint8_t* host_ring_ = nullptr;
   uint8_t* dev_ring_ = nullptr;
   size_t ring_pos_ = 0;

@@ -114,10 +114,13 @@ cudaError_t DecodeAttention(void* q, int64_t sq, void* k_new, int64_t sk_new, co
                             int num_heads, int num_kv_heads, int head_dim, float scale,
                             float rope_theta, void* out, int64_t so, cudaStream_t stream);
 // DecodeAttention split over keys (flash-decoding): each (row, head) is `splits` blocks over
-// consecutive key ranges, merged by a second kernel through `partials` (device f32, at least
-// DecodeAttentionPartialFloats(...) of them; unused and may be null when splits == 1). Same
-// contract as DecodeAttention; head_dim must be even. The grid depends only on the row count and
-// `splits`, never on the positions, so a captured graph replays it at any position.
+// consecutive key ranges, merged by the block that finishes last through `partials` (device f32,
+// at least DecodeAttentionPartialFloats(...) of them) and `counts` (device, at least rows·heads,
+// all zero before the first launch: each (row, head) counts its finished splits there and its
+// merge resets the count to zero); one launch at a time may use the two buffers (stream order);
+// both unused and may be null when splits == 1. Same contract as DecodeAttention; head_dim even.
+// The grid depends only on the row count and `splits`, never on the positions, so a captured graph
+// replays it at any position.
 inline constexpr int kMaxDecodeSplits = 16;
 // Splits that give ≈ 2 blocks per SM: ⌈2·sm_count / (rows·heads)⌉ in [1, kMaxDecodeSplits].
 int DecodeAttentionSplits(int rows, int num_heads, int sm_count);
@@ -126,7 +129,7 @@ cudaError_t DecodeAttentionSplit(void* q, int64_t sq, void* k_new, int64_t sk_ne
                                  const void* v_new, int64_t sv_new, const DecodeSlot* slots,
                                  int num_sessions, int num_heads, int num_kv_heads, int head_dim,
                                  float scale, float rope_theta, int splits, float* partials,
-                                 void* out, int64_t so, cudaStream_t stream);
+                                 unsigned* counts, void* out, int64_t so, cudaStream_t stream);
 // probs [num_q * H, num_k] (stride sp): row i*H + h = the softmax of query i, head h; masked and
 // causally hidden keys get 0.
 cudaError_t AttentionProbs(const AttentionArgs& a, void* probs, int64_t sp, cudaStream_t stream);

@@ -7,6 +7,7 @@
 // through shared memory at the end. f32 throughout; bf16 only on load and store.
 #include <cuda_bf16.h>
 
+#include <algorithm>
 #include <cfloat>
 
 #include "engine/cuda/kernels.h"
@@ -30,11 +31,18 @@ __device__ inline int64_t KeyCount(const AttentionArgs& a, int64_t i) {
   return n < a.num_k ? n : a.num_k;
 }
 
-// One (query row, head) of softmax attention over keys [0, nk) of k/v (rows sk/sv apart, already
-// offset to the head's columns), keys with vis[j] == 0 skipped (vis may be null). Called by the
-// whole block; writes hd outputs to o.
-__device__ void AttendRow(const bf16* q, const bf16* k, int64_t sk, const bf16* v, int64_t sv,
-                          int64_t nk, const uint8_t* vis, int hd, float scale, bf16* o) {
+// The unnormalised softmax attention of one (query row, head) over keys [k0, k1) of k/v (rows
+// sk/sv apart, already offset to the head's columns), keys with vis[j] == 0 skipped (vis may be
+// null). Called by the whole block of kBlockWarps warps: key j goes to warp (j - k0) %
+// kBlockWarps, which runs an online softmax over its keys with the head dimension on the lanes
+// (element d on lane d % 32: a key row is read in coalesced 64-byte pieces); the warps' (max, sum,
+// accumulator) are merged through shared memory. Every thread returns the block's max m and sum l
+// (l == 0: no visible key); acc[d] = Σ_j exp(s_j - m) v_j[d] is written for d < hd (acc may be
+// shared memory: visible after the caller's __syncthreads).
+template <int kBlockWarps>
+__device__ void WarpsAttend(const bf16* q, const bf16* k, int64_t sk, const bf16* v, int64_t sv,
+                            int64_t k0, int64_t k1, const uint8_t* vis, int hd, float scale,
+                            float* m_out, float* l_out, float* acc_out) {
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
   float qr[kPerLane], acc[kPerLane];
 #pragma unroll
@@ -44,7 +52,7 @@ __device__ void AttendRow(const bf16* q, const bf16* k, int64_t sk, const bf16* 
     acc[e] = 0.f;
   }
   float m = -FLT_MAX, l = 0.f;
-  for (int64_t j = warp; j < nk; j += kWarps) {
+  for (int64_t j = k0 + warp; j < k1; j += kBlockWarps) {
     if (vis != nullptr && vis[j] == 0) continue;
     const bf16* kj = k + j * sk;
     float dot = 0.f;
@@ -66,8 +74,8 @@ __device__ void AttendRow(const bf16* q, const bf16* k, int64_t sk, const bf16* 
     m = m_new;
   }
 
-  __shared__ float sm[kWarps], sl[kWarps];
-  __shared__ float sacc[kWarps][kMaxHeadDim];
+  __shared__ float sm[kBlockWarps], sl[kBlockWarps];
+  __shared__ float sacc[kBlockWarps][kMaxHeadDim];
   if (lane == 0) {
     sm[warp] = m;
     sl[warp] = l;
@@ -79,18 +87,32 @@ __device__ void AttendRow(const bf16* q, const bf16* k, int64_t sk, const bf16* 
   }
   __syncthreads();
   float gm = -FLT_MAX;
-  for (int w = 0; w < kWarps; ++w) gm = fmaxf(gm, sm[w]);
-  float gl = 0.f, f[kWarps];
-  for (int w = 0; w < kWarps; ++w) {
+  for (int w = 0; w < kBlockWarps; ++w) {
+    if (sl[w] > 0.f) gm = fmaxf(gm, sm[w]);
+  }
+  float gl = 0.f, f[kBlockWarps];
+  for (int w = 0; w < kBlockWarps; ++w) {
     f[w] = sl[w] > 0.f ? __expf(sm[w] - gm) : 0.f;
     gl += sl[w] * f[w];
   }
-  const float inv = gl > 0.f ? 1.f / gl : 0.f;  // no visible key: zeros, as on the CPU
-  for (int d = threadIdx.x; d < hd; d += kWarps * 32) {
-    float s = 0.f;
-    for (int w = 0; w < kWarps; ++w) s += sacc[w][d] * f[w];
-    o[d] = __float2bfloat16_rn(s * inv);
+  for (int d = threadIdx.x; d < hd; d += kBlockWarps * 32) {
+    float sum = 0.f;
+    for (int w = 0; w < kBlockWarps; ++w) sum += sacc[w][d] * f[w];
+    acc_out[d] = sum;
   }
+  *m_out = gm;
+  *l_out = gl;
+}
+
+// One (query row, head) of softmax attention over keys [0, nk): WarpsAttend, normalised, to o.
+__device__ void AttendRow(const bf16* q, const bf16* k, int64_t sk, const bf16* v, int64_t sv,
+                          int64_t nk, const uint8_t* vis, int hd, float scale, bf16* o) {
+  __shared__ float acc[kMaxHeadDim];
+  float m, l;
+  WarpsAttend<kWarps>(q, k, sk, v, sv, 0, nk, vis, hd, scale, &m, &l, acc);
+  __syncthreads();
+  const float inv = l > 0.f ? 1.f / l : 0.f;  // no visible key: zeros, as on the CPU
+  for (int d = threadIdx.x; d < hd; d += kWarps * 32) o[d] = __float2bfloat16_rn(acc[d] * inv);
 }
 
 __global__ void __launch_bounds__(kWarps * 32) AttentionKernel(AttentionArgs a, bf16* out,
@@ -105,37 +127,47 @@ __global__ void __launch_bounds__(kWarps * 32) AttentionKernel(AttentionArgs a, 
             a.scale, out + i * so + h * hd);
 }
 
-// Session b's new row (grid: sessions): with rope_theta > 0 its q and k heads are first rotated
-// in place (rotate-half RoPE at the position, the same f32 formula as the Rope kernel), then the
-// K/V row is written at the position of the session's caches.
+// Session b's new row, one block per (row b, head) of the q heads and then the kv heads, one
+// thread per rotated pair (j, j + hd/2): with rope_theta > 0 the head is rotated in place
+// (rotate-half RoPE at the row's position, the same f32 formula as the Rope kernel); a kv head's
+// block then writes its k (rotated) and v columns into the row at the position of the session's
+// caches. Every value a block writes it computed itself, so the blocks need no ordering.
 __global__ void DecodeWriteKernel(bf16* q, int64_t sq, bf16* k_new, int64_t sk_new,
                                   const bf16* v_new, int64_t sv_new,
-                                  const DecodeSlot* __restrict__ slots, int num_heads,
-                                  int num_kv_heads, int hd, float rope_theta) {
+                                  const DecodeSlot* __restrict__ slots, int num_heads, int hd,
+                                  float rope_theta) {
   const DecodeSlot s = slots[blockIdx.x];
-  bf16* qr = q + blockIdx.x * sq;
-  bf16* kn = k_new + blockIdx.x * sk_new;
-  const bf16* vn = v_new + blockIdx.x * sv_new;
-  if (rope_theta > 0.f) {
-    const int half = hd / 2;
-    for (int i = threadIdx.x; i < (num_heads + num_kv_heads) * half; i += blockDim.x) {
-      const int head = i / half, j = i % half;
-      bf16* x = head < num_heads ? qr + head * hd : kn + (head - num_heads) * hd;
-      const float inv_freq = 1.0f / powf(rope_theta, static_cast<float>(2 * j) / hd);
-      const float f = static_cast<float>(s.position) * inv_freq;
-      const float c = cosf(f), sn = sinf(f);
-      const float a = __bfloat162float(x[j]), b = __bfloat162float(x[j + half]);
-      x[j] = __float2bfloat16_rn(a * c - b * sn);
-      x[j + half] = __float2bfloat16_rn(b * c + a * sn);
-    }
-    __syncthreads();  // the rotated k row is read below by other threads
+  const int head = blockIdx.y;
+  const bool is_q = head < num_heads;
+  const int kvh = head - num_heads;
+  bf16* x = is_q ? q + blockIdx.x * sq + head * hd : k_new + blockIdx.x * sk_new + kvh * hd;
+  const int half = hd / 2;
+  bf16* kd = nullptr;
+  bf16* vd = nullptr;
+  const bf16* vn = nullptr;
+  if (!is_q) {
+    kd = static_cast<bf16*>(s.k) + s.position * s.sk + kvh * hd;
+    vd = static_cast<bf16*>(s.v) + s.position * s.sv + kvh * hd;
+    vn = v_new + blockIdx.x * sv_new + kvh * hd;
   }
-  bf16* kd = static_cast<bf16*>(s.k) + s.position * s.sk;
-  bf16* vd = static_cast<bf16*>(s.v) + s.position * s.sv;
-  const int64_t cols = int64_t{num_kv_heads} * hd;
-  for (int64_t c = threadIdx.x; c < cols; c += blockDim.x) {
-    kd[c] = kn[c];
-    vd[c] = vn[c];
+  for (int j = threadIdx.x; j < half; j += blockDim.x) {
+    bf16 lo = x[j], hi = x[j + half];
+    if (rope_theta > 0.f) {
+      const float inv_freq = 1.0f / powf(rope_theta, static_cast<float>(2 * j) / hd);
+      float sn, c;
+      sincosf(static_cast<float>(s.position) * inv_freq, &sn, &c);
+      const float a = __bfloat162float(lo), b = __bfloat162float(hi);
+      lo = __float2bfloat16_rn(a * c - b * sn);
+      hi = __float2bfloat16_rn(b * c + a * sn);
+      x[j] = lo;
+      x[j + half] = hi;
+    }
+    if (!is_q) {
+      kd[j] = lo;
+      kd[j + half] = hi;
+      vd[j] = vn[j];
+      vd[j + half] = vn[j + half];
+    }
   }
 }
 
@@ -156,11 +188,10 @@ __global__ void __launch_bounds__(kWarps * 32)
 //
 // Grid (rows, heads, splits): block z of (row b, head h) takes keys [z·c, (z+1)·c) of the row's [0,
 // position] with c = ⌈(position+1) / splits⌉, so one session's 32 heads still fill the GPU. The
-// block walks its keys in tiles of kSplitThreads, one key per thread for the score (the thread
-// reads the key's whole head row; the block's tile stays in L1), an online softmax over tiles, and
-// P·V with each thread owning two adjacent dims of one key group (coalesced V rows). One split
-// writes the output directly; several write (m, l, acc[hd]) partials that DecodeCombineKernel
-// merges.
+// block's warps share its keys (WarpsAttend: one key per warp at a time, the head dimension on the
+// lanes). One split writes the output directly; several write (m, l, acc[hd]) partials, and the
+// split that finishes last for its (row, head) — an atomic count per (row, head), reset by that
+// split — merges them and writes the output: no second kernel.
 constexpr int kSplitThreads = 128;
 constexpr int kSplitWarps = kSplitThreads / 32;
 
@@ -169,112 +200,35 @@ __device__ inline float WarpMax(float v) {
   return v;
 }
 
-// Block-wide max / sum of one value per thread (`red` holds kSplitWarps floats; every thread gets
-// the result; contains the __syncthreads it needs, so all threads must call it).
-__device__ inline float BlockMax(float v, float* red) {
-  v = WarpMax(v);
-  if (threadIdx.x % 32 == 0) red[threadIdx.x / 32] = v;
-  __syncthreads();
-  float r = red[0];
-  for (int w = 1; w < kSplitWarps; ++w) r = fmaxf(r, red[w]);
-  __syncthreads();
-  return r;
-}
-__device__ inline float BlockSum(float v, float* red) {
-  v = WarpSum(v);
-  if (threadIdx.x % 32 == 0) red[threadIdx.x / 32] = v;
-  __syncthreads();
-  float r = 0.f;
-  for (int w = 0; w < kSplitWarps; ++w) r += red[w];
-  __syncthreads();
-  return r;
-}
-
-// q·k of one key row (hd elements) against the scaled query in shared memory; kVec: 16-byte loads
-// (row 16-byte aligned, hd % 8 == 0).
-template <bool kVec>
-__device__ inline float KeyDot(const bf16* kj, const float* qs, int hd) {
-  float dot = 0.f;
-  if constexpr (kVec) {
-    for (int d = 0; d < hd; d += 8) {
-      const uint4 raw = *reinterpret_cast<const uint4*>(kj + d);
-      const __nv_bfloat162* pr = reinterpret_cast<const __nv_bfloat162*>(&raw);
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const float2 f = __bfloat1622float2(pr[e]);
-        dot += qs[d + 2 * e] * f.x + qs[d + 2 * e + 1] * f.y;
-      }
-    }
-  } else {
-    for (int d = 0; d < hd; ++d) dot += qs[d] * __bfloat162float(kj[d]);
+// Merges the `splits` partials (m, l, acc[hd]) of one (row, head) into its output row o; read
+// through L2 (__ldcg): other blocks wrote them during this kernel.
+__device__ void MergeSplits(const float* part, int hd, int splits, bf16* o) {
+  float gm = -INFINITY;
+  for (int z = 0; z < splits; ++z) {
+    if (__ldcg(part + z * (hd + 2) + 1) > 0.f) gm = fmaxf(gm, __ldcg(part + z * (hd + 2)));
   }
-  return dot;
-}
-
-template <bool kVec>
-__device__ void DecodeSplitBody(const bf16* q, const bf16* k, int64_t sk, const bf16* v, int64_t sv,
-                                int64_t k0, int64_t k1, const uint8_t* vis, int hd, float scale,
-                                float* m_out, float* l_out, float* acc_out) {
-  __shared__ float qs[kMaxHeadDim];
-  __shared__ float ps[kSplitThreads];
-  __shared__ float red[kSplitWarps];
-  __shared__ float accs[2 * kSplitThreads];
-  for (int d = threadIdx.x; d < hd; d += kSplitThreads) qs[d] = __bfloat162float(q[d]) * scale;
-  const int pairs = hd / 2;
-  const int groups = kSplitThreads / pairs;  // >= 1 (hd <= 256)
-  const int pair = threadIdx.x % pairs, group = threadIdx.x / pairs;
-  const bool pv_thread = group < groups;
-  float acc0 = 0.f, acc1 = 0.f, m = -INFINITY, l = 0.f;
-  __syncthreads();
-  for (int64_t t0 = k0; t0 < k1; t0 += kSplitThreads) {
-    const int64_t j = t0 + threadIdx.x;
-    float sc = -INFINITY;
-    if (j < k1 && (vis == nullptr || vis[j] != 0)) sc = KeyDot<kVec>(k + j * sk, qs, hd);
-    const float m_new = fmaxf(m, BlockMax(sc, red));
-    const float p = sc == -INFINITY ? 0.f : __expf(sc - m_new);
-    ps[threadIdx.x] = p;
-    const float corr = m == -INFINITY ? 0.f : __expf(m - m_new);  // acc, l are 0 while m is −∞
-    l = l * corr + BlockSum(p, red);  // its __syncthreads also publishes ps
-    acc0 *= corr;
-    acc1 *= corr;
-    m = m_new;
-    if (pv_thread && m != -INFINITY) {
-      const int64_t n = (k1 - t0) < kSplitThreads ? (k1 - t0) : kSplitThreads;
-      for (int64_t jj = group; jj < n; jj += groups) {
-        const float pj = ps[jj];
-        if (pj == 0.f) continue;
-        const bf16* vj = v + (t0 + jj) * sv + 2 * pair;
-        float2 f;
-        if constexpr (kVec) {
-          f = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(vj));
-        } else {
-          f = make_float2(__bfloat162float(vj[0]), __bfloat162float(vj[1]));
-        }
-        acc0 += pj * f.x;
-        acc1 += pj * f.y;
-      }
-    }
-    __syncthreads();  // ps is rewritten by the next tile
+  float f[kMaxDecodeSplits];
+  float gl = 0.f;
+  for (int z = 0; z < splits; ++z) {
+    const float lz = __ldcg(part + z * (hd + 2) + 1);
+    f[z] = lz > 0.f ? __expf(__ldcg(part + z * (hd + 2)) - gm) : 0.f;
+    gl += lz * f[z];
   }
-  if (pv_thread) {
-    accs[group * hd + 2 * pair] = acc0;
-    accs[group * hd + 2 * pair + 1] = acc1;
-  }
-  __syncthreads();
+  const float inv = gl > 0.f ? 1.f / gl : 0.f;  // no visible key: zeros, as on the CPU
   for (int d = threadIdx.x; d < hd; d += kSplitThreads) {
-    float s = 0.f;
-    for (int g = 0; g < groups; ++g) s += accs[g * hd + d];
-    acc_out[d] = s;
+    float sum = 0.f;
+    for (int z = 0; z < splits; ++z) {
+      if (f[z] != 0.f) sum += __ldcg(part + z * (hd + 2) + 2 + d) * f[z];
+    }
+    o[d] = __float2bfloat16_rn(sum * inv);
   }
-  *m_out = m;
-  *l_out = l;
 }
 
 // Row b, head h, split z (grid: rows x heads x splits).
 __global__ void __launch_bounds__(kSplitThreads)
     DecodeSplitKernel(const bf16* q, int64_t sq, const DecodeSlot* __restrict__ slots,
                       int num_heads, int num_kv_heads, int hd, float scale, int splits, bf16* out,
-                      int64_t so, float* partials) {
+                      int64_t so, float* partials, unsigned* counts) {
   const DecodeSlot s = slots[blockIdx.x];
   const int h = blockIdx.y, z = blockIdx.z;
   const int kvh = h / (num_heads / num_kv_heads);
@@ -285,22 +239,9 @@ __global__ void __launch_bounds__(kSplitThreads)
   const bf16* k = static_cast<const bf16*>(s.k) + kvh * hd;
   const bf16* v = static_cast<const bf16*>(s.v) + kvh * hd;
   const bf16* qr = q + blockIdx.x * sq + h * hd;
-  // 16-byte loads where every key / value row of this head is 16-byte aligned.
-  const bool vec = hd % 8 == 0 && (reinterpret_cast<uintptr_t>(k) % 16) == 0 &&
-                   (reinterpret_cast<uintptr_t>(v) % 16) == 0 && (s.sk * 2) % 16 == 0 &&
-                   (s.sv * 2) % 16 == 0;
-  __shared__ float m, l;
   __shared__ float acc[kMaxHeadDim];
-  float mm = 0.f, ll = 0.f;
-  if (vec) {
-    DecodeSplitBody<true>(qr, k, s.sk, v, s.sv, k0, k1, s.key_visible, hd, scale, &mm, &ll, acc);
-  } else {
-    DecodeSplitBody<false>(qr, k, s.sk, v, s.sv, k0, k1, s.key_visible, hd, scale, &mm, &ll, acc);
-  }
-  if (threadIdx.x == 0) {
-    m = mm;
-    l = ll;
-  }
+  float m, l;
+  WarpsAttend<kSplitWarps>(qr, k, s.sk, v, s.sv, k0, k1, s.key_visible, hd, scale, &m, &l, acc);
   __syncthreads();
   if (splits == 1) {
     const float inv = l > 0.f ? 1.f / l : 0.f;  // no visible key: zeros, as on the CPU
@@ -308,37 +249,24 @@ __global__ void __launch_bounds__(kSplitThreads)
     for (int d = threadIdx.x; d < hd; d += kSplitThreads) o[d] = __float2bfloat16_rn(acc[d] * inv);
     return;
   }
-  float* part = partials + ((int64_t{blockIdx.x} * num_heads + h) * splits + z) * (hd + 2);
+  const int64_t slot = int64_t{blockIdx.x} * num_heads + h;
+  float* part = partials + (slot * splits + z) * (hd + 2);
   if (threadIdx.x == 0) {
     part[0] = m;
     part[1] = l;
   }
   for (int d = threadIdx.x; d < hd; d += kSplitThreads) part[2 + d] = acc[d];
-}
-
-// Merges the splits' partials of row b, head h (grid: rows x heads).
-__global__ void __launch_bounds__(kSplitThreads)
-    DecodeCombineKernel(const float* __restrict__ partials, int num_heads, int hd, int splits,
-                        bf16* out, int64_t so) {
-  const float* part = partials + (int64_t{blockIdx.x} * num_heads + blockIdx.y) * splits * (hd + 2);
-  float gm = -INFINITY;
-  for (int z = 0; z < splits; ++z) {
-    if (part[z * (hd + 2) + 1] > 0.f) gm = fmaxf(gm, part[z * (hd + 2)]);
-  }
-  float f[kMaxDecodeSplits];
-  float gl = 0.f;
-  for (int z = 0; z < splits; ++z) {
-    const float lz = part[z * (hd + 2) + 1];
-    f[z] = lz > 0.f ? __expf(part[z * (hd + 2)] - gm) : 0.f;
-    gl += lz * f[z];
-  }
-  const float inv = gl > 0.f ? 1.f / gl : 0.f;
-  bf16* o = out + blockIdx.x * so + blockIdx.y * hd;
-  for (int d = threadIdx.x; d < hd; d += kSplitThreads) {
-    float s = 0.f;
-    for (int z = 0; z < splits; ++z) s += f[z] == 0.f ? 0.f : part[z * (hd + 2) + 2 + d] * f[z];
-    o[d] = __float2bfloat16_rn(s * inv);
-  }
+  // Publish this split's partial, then count it; the split that makes the count `splits` merges.
+  __threadfence();
+  __syncthreads();
+  __shared__ bool merges;
+  unsigned* done = counts + slot;
+  if (threadIdx.x == 0) merges = atomicAdd(done, 1u) == static_cast<unsigned>(splits - 1);
+  __syncthreads();
+  if (!merges) return;
+  __threadfence();
+  MergeSplits(partials + slot * splits * (hd + 2), hd, splits, out + blockIdx.x * so + h * hd);
+  if (threadIdx.x == 0) *done = 0;  // ready for the next launch (a graph replays this one)
 }
 
 // ---- Tiled attention (prefill, towers) ----
@@ -609,6 +537,21 @@ cudaError_t AttentionTiled(const AttentionArgs& a, void* out, int64_t so, cudaSt
   return cudaGetLastError();
 }
 
+namespace {
+
+void LaunchDecodeWrite(void* q, int64_t sq, void* k_new, int64_t sk_new, const void* v_new,
+                       int64_t sv_new, const DecodeSlot* slots, int num_sessions, int num_heads,
+                       int num_kv_heads, int head_dim, float rope_theta, cudaStream_t stream) {
+  const dim3 grid(static_cast<unsigned>(num_sessions),
+                  static_cast<unsigned>(num_heads + num_kv_heads));
+  const int threads = std::min(128, std::max(32, head_dim / 2));
+  DecodeWriteKernel<<<grid, threads, 0, stream>>>(
+      static_cast<bf16*>(q), sq, static_cast<bf16*>(k_new), sk_new, static_cast<const bf16*>(v_new),
+      sv_new, slots, num_heads, head_dim, rope_theta);
+}
+
+}  // namespace
+
 cudaError_t DecodeAttention(void* q, int64_t sq, void* k_new, int64_t sk_new, const void* v_new,
                             int64_t sv_new, const DecodeSlot* slots, int num_sessions,
                             int num_heads, int num_kv_heads, int head_dim, float scale,
@@ -619,9 +562,8 @@ cudaError_t DecodeAttention(void* q, int64_t sq, void* k_new, int64_t sk_new, co
   }
   if (num_sessions > 0) {
     const unsigned b = static_cast<unsigned>(num_sessions);
-    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<bf16*>(q), sq, static_cast<bf16*>(k_new),
-                                             sk_new, static_cast<const bf16*>(v_new), sv_new, slots,
-                                             num_heads, num_kv_heads, head_dim, rope_theta);
+    LaunchDecodeWrite(q, sq, k_new, sk_new, v_new, sv_new, slots, num_sessions, num_heads,
+                      num_kv_heads, head_dim, rope_theta, stream);
     DecodeAttentionKernel<<<dim3(b, static_cast<unsigned>(num_heads)), kWarps * 32, 0, stream>>>(
         static_cast<const bf16*>(q), sq, slots, num_heads, num_kv_heads, head_dim, scale,
         static_cast<bf16*>(out), so);
@@ -644,25 +586,20 @@ cudaError_t DecodeAttentionSplit(void* q, int64_t sq, void* k_new, int64_t sk_ne
                                  const void* v_new, int64_t sv_new, const DecodeSlot* slots,
                                  int num_sessions, int num_heads, int num_kv_heads, int head_dim,
                                  float scale, float rope_theta, int splits, float* partials,
-                                 void* out, int64_t so, cudaStream_t stream) {
+                                 unsigned* counts, void* out, int64_t so, cudaStream_t stream) {
   if (head_dim <= 0 || head_dim > kMaxHeadDim || head_dim % 2 != 0 || num_kv_heads <= 0 ||
       num_heads % num_kv_heads != 0 || (num_sessions > 0 && slots == nullptr) || splits < 1 ||
-      splits > kMaxDecodeSplits || (splits > 1 && partials == nullptr)) {
+      splits > kMaxDecodeSplits || (splits > 1 && (partials == nullptr || counts == nullptr))) {
     return cudaErrorInvalidValue;
   }
   if (num_sessions > 0) {
     const unsigned b = static_cast<unsigned>(num_sessions);
-    DecodeWriteKernel<<<b, 256, 0, stream>>>(static_cast<bf16*>(q), sq, static_cast<bf16*>(k_new),
-                                             sk_new, static_cast<const bf16*>(v_new), sv_new, slots,
-                                             num_heads, num_kv_heads, head_dim, rope_theta);
+    LaunchDecodeWrite(q, sq, k_new, sk_new, v_new, sv_new, slots, num_sessions, num_heads,
+                      num_kv_heads, head_dim, rope_theta, stream);
     const dim3 grid(b, static_cast<unsigned>(num_heads), static_cast<unsigned>(splits));
     DecodeSplitKernel<<<grid, kSplitThreads, 0, stream>>>(
         static_cast<const bf16*>(q), sq, slots, num_heads, num_kv_heads, head_dim, scale, splits,
-        static_cast<bf16*>(out), so, partials);
-    if (splits > 1) {
-      DecodeCombineKernel<<<dim3(b, static_cast<unsigned>(num_heads)), kSplitThreads, 0, stream>>>(
-          partials, num_heads, head_dim, splits, static_cast<bf16*>(out), so);
-    }
+        static_cast<bf16*>(out), so, partials, counts);
   }
   return cudaGetLastError();
 }

@@ -14,6 +14,7 @@
 //   and writes silu(gate) · up, so the [M, 2N] intermediate never exists.
 #include <cuda_bf16.h>
 
+#include "engine/cuda/bf16_vector.cuh"
 #include "engine/cuda/kernels.h"
 
 namespace vla::cuda {
@@ -22,17 +23,6 @@ namespace {
 using bf16 = __nv_bfloat16;
 constexpr int kWarpsPerBlock = 4;
 constexpr int kUnroll = 4;  // 16-byte loads in flight per lane and weight row
-
-// 8 bf16 of a 16-byte vector as floats.
-__device__ inline void Unpack8(const uint4& v, float (&f)[8]) {
-  const __nv_bfloat162* p = reinterpret_cast<const __nv_bfloat162*>(&v);
-#pragma unroll
-  for (int i = 0; i < 4; ++i) {
-    const float2 t = __bfloat1622float2(p[i]);
-    f[2 * i] = t.x;
-    f[2 * i + 1] = t.y;
-  }
-}
 
 __device__ inline float Dot8(const float (&a)[8], const float (&b)[8], float acc) {
 #pragma unroll
@@ -181,8 +171,6 @@ cudaError_t LaunchGemv(const GemvArgs& a, int64_t M, cudaStream_t stream) {
   }
   return cudaGetLastError();
 }
-
-bool Aligned16(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 15u) == 0; }
 
 }  // namespace
 

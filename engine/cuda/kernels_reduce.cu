@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cfloat>
 
+#include "engine/cuda/bf16_vector.cuh"
 #include "engine/cuda/kernels.h"
 
 namespace vla::cuda {
@@ -31,39 +32,80 @@ __device__ float BlockSum(float v) {
   return r;
 }
 
-__global__ void LayerNormKernel(const bf16* x, int64_t sx, const bf16* w, const bf16* b,
-                                float eps, bf16* y, int64_t sy, int64_t cols) {
-  const bf16* xr = x + blockIdx.x * sx;
-  bf16* yr = y + blockIdx.x * sy;
+// A row sum for the norms (of x - shift, or of its square), 8 columns per load where the row is
+// 16-byte aligned and cols % 8 == 0 (kVec), else one column per load.
+template <bool kVec>
+__device__ float RowSum(const bf16* xr, int64_t cols, float shift, bool square) {
   float s = 0.f;
-  for (int64_t c = threadIdx.x; c < cols; c += kThreads) s += __bfloat162float(xr[c]);
-  const float mean = BlockSum(s) / static_cast<float>(cols);
-  float v = 0.f;
-  for (int64_t c = threadIdx.x; c < cols; c += kThreads) {
-    const float d = __bfloat162float(xr[c]) - mean;
-    v += d * d;
+  if constexpr (kVec) {
+    for (int64_t c = threadIdx.x * int64_t{8}; c < cols; c += kThreads * int64_t{8}) {
+      float v[8];
+      Load8(xr + c, v);
+#pragma unroll
+      for (int i = 0; i < 8; ++i) {
+        const float d = v[i] - shift;
+        s += square ? d * d : d;
+      }
+    }
+  } else {
+    for (int64_t c = threadIdx.x; c < cols; c += kThreads) {
+      const float d = __bfloat162float(xr[c]) - shift;
+      s += square ? d * d : d;
+    }
   }
-  const float inv = rsqrtf(BlockSum(v) / static_cast<float>(cols) + eps);
-  for (int64_t c = threadIdx.x; c < cols; c += kThreads) {
-    const float o = (__bfloat162float(xr[c]) - mean) * inv * __bfloat162float(w[c]) +
-                    (b != nullptr ? __bfloat162float(b[c]) : 0.f);
-    yr[c] = __float2bfloat16_rn(o);
+  return BlockSum(s);
+}
+
+// y = (x - shift) * inv * w (+ b), rounded to bf16 once.
+template <bool kVec>
+__device__ void RowScale(const bf16* xr, const bf16* w, const bf16* b, float shift, float inv,
+                         bf16* yr, int64_t cols) {
+  if constexpr (kVec) {
+    for (int64_t c = threadIdx.x * int64_t{8}; c < cols; c += kThreads * int64_t{8}) {
+      float v[8], g[8], o[8];
+      Load8(xr + c, v);
+      Load8(w + c, g);
+      if (b != nullptr) {
+        Load8(b + c, o);
+      } else {
+#pragma unroll
+        for (int i = 0; i < 8; ++i) o[i] = 0.f;
+      }
+#pragma unroll
+      for (int i = 0; i < 8; ++i) o[i] += (v[i] - shift) * inv * g[i];
+      Store8(yr + c, o);
+    }
+  } else {
+    for (int64_t c = threadIdx.x; c < cols; c += kThreads) {
+      const float o = (__bfloat162float(xr[c]) - shift) * inv * __bfloat162float(w[c]) +
+                      (b != nullptr ? __bfloat162float(b[c]) : 0.f);
+      yr[c] = __float2bfloat16_rn(o);
+    }
   }
 }
 
+template <bool kVec>
+__global__ void LayerNormKernel(const bf16* x, int64_t sx, const bf16* w, const bf16* b, float eps,
+                                bf16* y, int64_t sy, int64_t cols) {
+  const bf16* xr = x + blockIdx.x * sx;
+  const float mean = RowSum<kVec>(xr, cols, 0.f, false) / static_cast<float>(cols);
+  const float inv = rsqrtf(RowSum<kVec>(xr, cols, mean, true) / static_cast<float>(cols) + eps);
+  RowScale<kVec>(xr, w, b, mean, inv, y + blockIdx.x * sy, cols);
+}
+
+template <bool kVec>
 __global__ void RmsNormKernel(const bf16* x, int64_t sx, const bf16* w, float eps, bf16* y,
                               int64_t sy, int64_t cols) {
   const bf16* xr = x + blockIdx.x * sx;
-  bf16* yr = y + blockIdx.x * sy;
-  float s = 0.f;
-  for (int64_t c = threadIdx.x; c < cols; c += kThreads) {
-    const float v = __bfloat162float(xr[c]);
-    s += v * v;
-  }
-  const float inv = rsqrtf(BlockSum(s) / static_cast<float>(cols) + eps);
-  for (int64_t c = threadIdx.x; c < cols; c += kThreads) {
-    yr[c] = __float2bfloat16_rn(__bfloat162float(xr[c]) * inv * __bfloat162float(w[c]));
-  }
+  const float inv = rsqrtf(RowSum<kVec>(xr, cols, 0.f, true) / static_cast<float>(cols) + eps);
+  RowScale<kVec>(xr, w, nullptr, 0.f, inv, y + blockIdx.x * sy, cols);
+}
+
+// The vector path of a norm: every row and weight 16-byte aligned, cols and strides % 8 == 0.
+bool NormVec(const void* x, int64_t sx, const void* w, const void* b, const void* y, int64_t sy,
+             int64_t cols) {
+  return cols % 8 == 0 && sx % 8 == 0 && sy % 8 == 0 && Aligned16(x) && Aligned16(w) &&
+         Aligned16(y) && (b == nullptr || Aligned16(b));
 }
 
 // (value, index) maximum; the lower index wins ties, NaN never wins.
@@ -146,9 +188,11 @@ cudaError_t RowEntropy(const void* x, int64_t sx, int64_t rows, int64_t cols, vo
 cudaError_t LayerNorm(const void* x, int64_t sx, const void* w, const void* b, float eps,
                       void* y, int64_t sy, int64_t rows, int64_t cols, cudaStream_t stream) {
   if (rows > 0) {
-    LayerNormKernel<<<static_cast<unsigned>(rows), kThreads, 0, stream>>>(
-        static_cast<const bf16*>(x), sx, static_cast<const bf16*>(w),
-        static_cast<const bf16*>(b), eps, static_cast<bf16*>(y), sy, cols);
+    auto* kernel =
+        NormVec(x, sx, w, b, y, sy, cols) ? LayerNormKernel<true> : LayerNormKernel<false>;
+    kernel<<<static_cast<unsigned>(rows), kThreads, 0, stream>>>(
+        static_cast<const bf16*>(x), sx, static_cast<const bf16*>(w), static_cast<const bf16*>(b),
+        eps, static_cast<bf16*>(y), sy, cols);
   }
   return cudaGetLastError();
 }
@@ -156,9 +200,11 @@ cudaError_t LayerNorm(const void* x, int64_t sx, const void* w, const void* b, f
 cudaError_t RmsNorm(const void* x, int64_t sx, const void* w, float eps, void* y, int64_t sy,
                     int64_t rows, int64_t cols, cudaStream_t stream) {
   if (rows > 0) {
-    RmsNormKernel<<<static_cast<unsigned>(rows), kThreads, 0, stream>>>(
-        static_cast<const bf16*>(x), sx, static_cast<const bf16*>(w), eps,
-        static_cast<bf16*>(y), sy, cols);
+    auto* kernel =
+        NormVec(x, sx, w, nullptr, y, sy, cols) ? RmsNormKernel<true> : RmsNormKernel<false>;
+    kernel<<<static_cast<unsigned>(rows), kThreads, 0, stream>>>(static_cast<const bf16*>(x), sx,
+                                                                 static_cast<const bf16*>(w), eps,
+                                                                 static_cast<bf16*>(y), sy, cols);
   }
   return cudaGetLastError();
 }

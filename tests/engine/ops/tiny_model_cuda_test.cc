@@ -6,9 +6,16 @@
 // same values).
 //
 // Tolerances (RelErr, op_test_util.h):
-// - CUDA vs CPU, kTolModel = 2e-2: every activation of the CUDA forward is bf16, so each of the
+// - CUDA vs CPU, kTolModel = 3e-2: every activation of the CUDA forward is bf16, so each of the
 //   ~30 ops between the pixels and the logits adds up to 2^-8 relative; the errors partly cancel
-//   (a CPU backend rounding every op's output to bf16 stays within 9e-3 here).
+//   (a CPU backend rounding every op's output to bf16 stays within 9e-3 here). The serving kernels
+//   round at other points than the CPU reference does (the tensor-core attention rounds P to bf16
+//   before P·V; the fused decode products never round the normed row): on an H100 (2026-12-21,
+//   run-on-gpu.sh's model_kernels step) the decode logits moved by 2.04-2.25e-2 of max|logit| with
+//   any one of the three kernel choices reverted to the landed kernel, by < 2e-2 with all three
+//   reverted: an error spread over the kernels (≈ 4 bf16 steps at |logit| ≈ 2), none of them an
+//   outlier, so the bound is 3e-2 — half the ~6e-2 by which reusing all 256 visual tokens of
+//   another frame moves the logits (the guard cases below).
 //   Token ids are compared where the CPU's top-2 logit gap exceeds 2 · kTolModel · max|logit|:
 //   logits within the tolerance cannot swap such a pair, so a mismatch there is a bug.
 // - CUDA vs CUDA, kTolSameBackend = 1e-2: the same ops on the same values, but GEMMs over
@@ -51,7 +58,7 @@ using openvla::ReusePlan;
 using openvla::RgbImage;
 using openvla::Session;
 
-constexpr double kTolModel = 2e-2;
+constexpr double kTolModel = 3e-2;
 // Attention statistics (probabilities, their head means and entropies), kTolStats = 6e-2: a
 // probability is exp of a score q·k·scale whose bf16 inputs (q, k rounded to 2^-8 relative, and
 // carrying the activations' error from the layers before) move it by ≈ 2^-8 · |score| absolute,
@@ -371,7 +378,7 @@ TEST_F(ModelTest, CudaMatchesCpuOnAttentionStatistics) {
                          kTolStats, absl::StrCat("layer ", l, " text->vision (tolerance 6e-2)")));
   }
   EXPECT_TRUE(
-      RelClose(g.layer_entropy, w.layer_entropy, 0, kTolModel, "layer entropies (tolerance 2e-2)"));
+      RelClose(g.layer_entropy, w.layer_entropy, 0, kTolModel, "layer entropies (tolerance 3e-2)"));
 }
 
 TEST_F(ModelTest, EmptyPlanEqualsNullPlanBitForBitOnCuda) {
