@@ -121,6 +121,13 @@ class Backend {
   virtual void Attention(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
                          const Tensor& v, std::span<const uint8_t> key_visible,
                          const AttentionShape& shape, const Tensor& out) = 0;
+  // `batch` independent Attentions stacked by rows (a ViT tower's images): item b is rows
+  // [b·Tq, (b+1)·Tq) of q and out and rows [b·Tk, (b+1)·Tk) of k and v (Tq = q.rows() / batch,
+  // Tk = k.rows() / batch), every item with the same q_pos [Tq] and key_visible (empty or [Tk]).
+  // Default (backend.cc): Attention once per item.
+  virtual void AttentionBatch(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
+                              const Tensor& v, std::span<const uint8_t> key_visible,
+                              const AttentionShape& shape, int64_t batch, const Tensor& out);
   // One decode step of several sessions at once. For each b: row b of k_new / v_new [B, Hkv*hd]
   // is written to row sessions[b].position of that session's caches, then out row b = causal
   // attention of q row b (at that position) over cache rows [0, position], masked by
@@ -207,8 +214,8 @@ struct CudaBackendOptions {
   // 0 turns them off (every scope returns false).
   int max_graphs = 32;
   // DecodeAttention split over keys across blocks (flash-decoding: ≈ 2 blocks per SM at any
-  // batch, merged by a second kernel) instead of one block per (row, head); its op tests
-  // (tests/engine/ops/decode_attention_test.cc runs both) passed on an H200 (2026-12-21).
+  // batch, merged by the split that finishes last) instead of one block per (row, head); its op
+  // tests (tests/engine/ops/decode_attention_test.cc runs both) passed on an H200 (2026-12-21).
   bool split_decode_attention = true;
   // cuBLASLt's algorithm for each product measured among its heuristic's top candidates, once per
   // problem class (engine/cuda/gemm_planner.h); false: the heuristic's first choice. Off: it gained

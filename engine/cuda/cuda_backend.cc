@@ -411,6 +411,42 @@ class CudaBackend final : public Backend {
     KeepFirstError(cuda::Attention(a, out.data(), out.stride(), ctx_->stream), "Attention");
   }
 
+  // One tensor-core launch for every item (grid z), when that kernel is chosen and supports
+  // them; otherwise Attention per item (the default).
+  void AttentionBatch(const Tensor& q, std::span<const int32_t> q_pos, const Tensor& k,
+                      const Tensor& v, std::span<const uint8_t> key_visible,
+                      const AttentionShape& s, int64_t batch, const Tensor& out) override {
+    VLA_CHECK(batch > 0 && q.rows() % batch == 0 && k.rows() % batch == 0 && v.rows() == k.rows() &&
+              out.rows() == q.rows());
+    const int64_t tq = q.rows() / batch, tk = k.rows() / batch;
+    if (batch == 1 || options_.attention_kernel != CudaAttentionKernel::kTensorCore) {
+      Backend::AttentionBatch(q, q_pos, k, v, key_visible, s, batch, out);
+      return;
+    }
+    const Tensor q0 = q.RowSlice(0, tq), k0 = k.RowSlice(0, tk), v0 = v.RowSlice(0, tk);
+    VLA_CHECK(q0.cols() == s.num_heads * s.head_dim && k0.cols() == s.num_kv_heads * s.head_dim &&
+              v0.cols() == k0.cols() && out.cols() == q0.cols() &&
+              static_cast<int64_t>(q_pos.size()) == tq);
+    VLA_CHECK(key_visible.empty() || static_cast<int64_t>(key_visible.size()) == tk);
+    MakeDeviceCurrent();
+    cuda::AttentionArgs a;
+    if (!FillAttentionArgs(q0, q_pos, k0, key_visible, s, &a)) return;
+    a.v = v0.data();
+    a.sv = v0.stride();
+    a.num_batches = static_cast<int>(batch);
+    a.batch_stride_q = tq * q.stride();
+    a.batch_stride_k = tk * k.stride();
+    a.batch_stride_v = tk * v.stride();
+    a.batch_stride_out = tq * out.stride();
+    if (!cuda::AttentionMmaSupports(a, out.data(), out.stride())) {
+      Backend::AttentionBatch(q, q_pos, k, v, key_visible, s, batch, out);
+      return;
+    }
+    if (!Launching()) return;
+    KeepFirstError(cuda::AttentionMma(a, out.data(), out.stride(), ctx_->stream),
+                   "AttentionBatch (tensor cores)");
+  }
+
   void DecodeAttention(const Tensor& q, const Tensor& k_new, const Tensor& v_new,
                        std::span<const DecodeSession> sessions, const AttentionShape& s,
                        const Tensor& out) override {

@@ -79,6 +79,11 @@ struct AttentionArgs {
   int num_heads = 0, num_kv_heads = 0, head_dim = 0;
   float scale = 0.f;
   bool causal = false;
+  // AttentionMma only: `num_batches` items, item b's q, k, v and out `b` times these strides
+  // (elements) after the first's, all with the same q_pos and key_visible. The other attention
+  // kernels need num_batches == 1.
+  int num_batches = 1;
+  int64_t batch_stride_q = 0, batch_stride_k = 0, batch_stride_v = 0, batch_stride_out = 0;
 };
 // out [num_q, H*hd] (stride so) = softmax(q kᵀ · scale, masked) v.
 cudaError_t Attention(const AttentionArgs& a, void* out, int64_t so, cudaStream_t stream);

@@ -499,7 +499,7 @@ __global__ void __launch_bounds__(kWarps * 32) AttentionProbsKernel(AttentionArg
 
 bool Valid(const AttentionArgs& a) {
   return a.head_dim > 0 && a.head_dim <= kMaxHeadDim && a.num_kv_heads > 0 &&
-         a.num_heads % a.num_kv_heads == 0;
+         a.num_heads % a.num_kv_heads == 0 && a.num_batches == 1;
 }
 
 }  // namespace

@@ -156,9 +156,11 @@ __global__ void __launch_bounds__(kMmaThreads)
   const int kvh = h / (a.num_heads / a.num_kv_heads);
   const int hd = a.head_dim;
   const int nq = static_cast<int>(a.num_q - q0 < kBlockQ ? a.num_q - q0 : kBlockQ);
-  const bf16* qg = static_cast<const bf16*>(a.q) + h * hd;
-  const bf16* kg = static_cast<const bf16*>(a.k) + kvh * hd;
-  const bf16* vg = static_cast<const bf16*>(a.v) + kvh * hd;
+  const int64_t item = blockIdx.z;
+  const bf16* qg = static_cast<const bf16*>(a.q) + item * a.batch_stride_q + h * hd;
+  const bf16* kg = static_cast<const bf16*>(a.k) + item * a.batch_stride_k + kvh * hd;
+  const bf16* vg = static_cast<const bf16*>(a.v) + item * a.batch_stride_v + kvh * hd;
+  out += item * a.batch_stride_out;
 
   // Keys past every row's position are hidden from the whole block.
   int64_t key_end = a.num_k;
@@ -298,7 +300,7 @@ cudaError_t LaunchMma(const AttentionArgs& a, bf16* out, int64_t so, cudaStream_
     if (e != cudaSuccess) return e;
   }
   const dim3 grid(static_cast<unsigned>((a.num_q + kBlockQ - 1) / kBlockQ),
-                  static_cast<unsigned>(a.num_heads));
+                  static_cast<unsigned>(a.num_heads), static_cast<unsigned>(a.num_batches));
   AttentionMmaKernel<HD><<<grid, kMmaThreads, smem, stream>>>(a, out, so);
   return cudaGetLastError();
 }
@@ -311,7 +313,9 @@ bool AttentionMmaSupports(const AttentionArgs& a, const void* out, int64_t so) {
   return a.head_dim > 0 && a.head_dim <= kMaxMmaHeadDim && a.head_dim % 8 == 0 &&
          a.num_kv_heads > 0 && a.num_heads % a.num_kv_heads == 0 && a.sq % 8 == 0 &&
          a.sk % 8 == 0 && a.sv % 8 == 0 && so % 2 == 0 && Aligned(a.q, 16) && Aligned(a.k, 16) &&
-         Aligned(a.v, 16) && Aligned(out, 4) && (!a.causal || a.q_pos != nullptr);
+         Aligned(a.v, 16) && Aligned(out, 4) && (!a.causal || a.q_pos != nullptr) &&
+         a.num_batches >= 1 && a.num_batches <= 65535 && a.batch_stride_q % 8 == 0 &&
+         a.batch_stride_k % 8 == 0 && a.batch_stride_v % 8 == 0 && a.batch_stride_out % 2 == 0;
 }
 
 cudaError_t AttentionMma(const AttentionArgs& a, void* out, int64_t so, cudaStream_t stream) {

@@ -292,12 +292,8 @@ struct OpenVlaModel::Impl {
       const VitBlock& block = tower.blocks[index];
       be->LayerNorm(hidden, block.norm1_w, block.norm1_b, config.norm_eps, normed);
       be->MatMul(normed, block.qkv.w, block.qkv.b, qkv);
-      for (int64_t b = 0; b < batch; ++b) {
-        const Tensor item = qkv.RowSlice(b * tokens, (b + 1) * tokens);
-        be->Attention(item.ColSlice(0, width), positions, item.ColSlice(width, 2 * width),
-                      item.ColSlice(2 * width, 3 * width), {}, shape,
-                      attn.RowSlice(b * tokens, (b + 1) * tokens));
-      }
+      be->AttentionBatch(qkv.ColSlice(0, width), positions, qkv.ColSlice(width, 2 * width),
+                         qkv.ColSlice(2 * width, 3 * width), {}, shape, batch, attn);
       be->MatMul(attn, block.proj.w, block.proj.b, projected);
       if (config.layer_scale) be->MulColumns(projected, block.ls1);
       be->Add(hidden, projected);

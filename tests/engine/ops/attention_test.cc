@@ -189,6 +189,42 @@ class AttentionTest : public OpTest {
       ASSERT_NEAR(sum, any_visible ? 1.0 : 0.0, kTolAttention) << "probabilities of row " << r;
     }
   }
+  // AttentionBatch over `batch` images stacked by rows (q, k, v ColSlices of one fused
+  // [batch * tk, (H + 2 Hkv) hd] buffer, as a ViT tower calls it), CUDA (one tensor-core launch)
+  // against the CPU's Attention per item; key_visible, when the case masks, is shared.
+  void CheckBatch(const AttnCase& c, int64_t batch) {
+    ASSERT_TRUE(c.fused);
+    std::vector<Host> items;
+    for (int64_t b = 0; b < batch; ++b) items.push_back(MakeHost(c));
+    std::vector<float> qkv;
+    for (const Host& h : items) qkv.insert(qkv.end(), h.qkv.begin(), h.qkv.end());
+    const Host& h = items[0];
+    const int64_t w = h.qd + 2 * h.kvd;
+    const std::string what =
+        absl::StrCat(Describe("AttentionBatch", c, h.q_pos.size()), " batch ", batch);
+    SCOPED_TRACE(what);
+    auto run = [&](Backend& b, std::vector<float>* out) {
+      VLA_ASSERT_OK_AND_ASSIGN(Tensor t, UploadNew(b, batch * c.tk, w, qkv));
+      VLA_ASSERT_OK_AND_ASSIGN(Tensor o, Poisoned(b, batch * c.tk, h.qd));
+      b.AttentionBatch(t.ColSlice(0, h.qd), h.q_pos, t.ColSlice(h.qd, h.qd + h.kvd),
+                       t.ColSlice(h.qd + h.kvd, w), h.visible, Shape(c), batch, o);
+      VLA_ASSERT_OK_AND_ASSIGN(*out, Fetch(b, o));
+    };
+    ExpectCudaMatchesCpu(run, h.qd, kTolAttention, what);
+    // The same batch as `batch` single Attention calls on the CPU: the batch's default.
+    std::vector<float> batched, single;
+    ASSERT_NO_FATAL_FAILURE(run(cpu(), &batched));
+    VLA_ASSERT_OK_AND_ASSIGN(Tensor t, UploadNew(cpu(), batch * c.tk, w, qkv));
+    VLA_ASSERT_OK_AND_ASSIGN(Tensor o, Poisoned(cpu(), batch * c.tk, h.qd));
+    for (int64_t b = 0; b < batch; ++b) {
+      const Tensor item = t.RowSlice(b * c.tk, (b + 1) * c.tk);
+      cpu().Attention(item.ColSlice(0, h.qd), h.q_pos, item.ColSlice(h.qd, h.qd + h.kvd),
+                      item.ColSlice(h.qd + h.kvd, w), h.visible, Shape(c),
+                      o.RowSlice(b * c.tk, (b + 1) * c.tk));
+    }
+    VLA_ASSERT_OK_AND_ASSIGN(single, Fetch(cpu(), o));
+    EXPECT_EQ(batched, single) << what << ": the CPU batch differs from its items one by one";
+  }
 };
 
 // Case tables: one case per statement, wrapped by hand (clang-format would put every field on
@@ -299,6 +335,16 @@ TEST_F(AttentionTest, ProbsOfAQuerySubset) {
   CheckProbs({.tk = 301, .q_pos = {300}, .heads = 32, .kv_heads = 8, .head_dim = 128,
               .causal = true, .q_range = 12.0f});
   CheckProbs({.tk = 97, .q_pos = {3}, .heads = 2, .kv_heads = 1, .head_dim = 64, .masked = 0.5});
+}
+
+TEST_F(AttentionTest, BatchOfImagesInOneLaunch) {
+  // The towers' images as one AttentionBatch: DINO (261 tokens, hd 64), SigLIP (256, hd 72), and
+  // a causal, masked batch (the contract allows it; the towers use neither).
+  CheckBatch({.tk = 261, .heads = 4, .kv_heads = 4, .head_dim = 64, .fused = true}, 3);
+  CheckBatch({.tk = 256, .heads = 2, .kv_heads = 2, .head_dim = 72, .fused = true}, 5);
+  CheckBatch({.tk = 77, .heads = 4, .kv_heads = 2, .head_dim = 32, .causal = true,
+              .masked = 0.3, .fused = true}, 2);
+  CheckBatch({.tk = 40, .heads = 2, .kv_heads = 2, .head_dim = 16, .fused = true}, 1);
 }
 
 // clang-format on
