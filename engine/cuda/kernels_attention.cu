@@ -35,10 +35,11 @@ __device__ inline int64_t KeyCount(const AttentionArgs& a, int64_t i) {
 // sk/sv apart, already offset to the head's columns), keys with vis[j] == 0 skipped (vis may be
 // null). Called by the whole block of kBlockWarps warps: key j goes to warp (j - k0) %
 // kBlockWarps, which runs an online softmax over its keys with the head dimension on the lanes
-// (element d on lane d % 32: a key row is read in coalesced 64-byte pieces); the warps' (max, sum,
-// accumulator) are merged through shared memory. Every thread returns the block's max m and sum l
-// (l == 0: no visible key); acc[d] = Σ_j exp(s_j - m) v_j[d] is written for d < hd (acc may be
-// shared memory: visible after the caller's __syncthreads).
+// (element d on lane d % 32: a key row is read in coalesced 64-byte pieces), kKeysAtOnce keys at a
+// time (their K and V rows loaded together, so a warp waits for memory once per group rather than
+// twice per key); the warps' (max, sum, accumulator) are merged through shared memory. Every thread
+// returns the block's max m and sum l (l == 0: no visible key); acc[d] = Σ_j exp(s_j - m) v_j[d] is
+// written for d < hd (acc may be shared memory: visible after the caller's __syncthreads).
 template <int kBlockWarps>
 __device__ void WarpsAttend(const bf16* q, const bf16* k, int64_t sk, const bf16* v, int64_t sv,
                             int64_t k0, int64_t k1, const uint8_t* vis, int hd, float scale,
@@ -52,24 +53,43 @@ __device__ void WarpsAttend(const bf16* q, const bf16* k, int64_t sk, const bf16
     acc[e] = 0.f;
   }
   float m = -FLT_MAX, l = 0.f;
-  for (int64_t j = k0 + warp; j < k1; j += kBlockWarps) {
-    if (vis != nullptr && vis[j] == 0) continue;
-    const bf16* kj = k + j * sk;
-    float dot = 0.f;
+  constexpr int kKeysAtOnce = 4;
+  for (int64_t j0 = k0 + warp; j0 < k1; j0 += kBlockWarps * kKeysAtOnce) {
+    bf16 kv[kKeysAtOnce][kPerLane], vv[kKeysAtOnce][kPerLane];
+    bool ok[kKeysAtOnce];
 #pragma unroll
-    for (int e = 0; e < kPerLane; ++e) {
-      const int d = lane + 32 * e;
-      if (d < hd) dot += qr[e] * __bfloat162float(kj[d]);
+    for (int u = 0; u < kKeysAtOnce; ++u) {
+      const int64_t j = j0 + int64_t{u} * kBlockWarps;
+      ok[u] = j < k1 && (vis == nullptr || vis[j] != 0);
+#pragma unroll
+      for (int e = 0; e < kPerLane; ++e) {
+        const int d = lane + 32 * e;
+        const bool load = ok[u] && d < hd;
+        kv[u][e] = load ? k[j * sk + d] : __float2bfloat16(0.f);
+        vv[u][e] = load ? v[j * sv + d] : __float2bfloat16(0.f);
+      }
     }
-    const float s = WarpSum(dot);
-    const float m_new = fmaxf(m, s);
-    const float corr = __expf(m - m_new), p = __expf(s - m_new);
-    l = l * corr + p;
-    const bf16* vj = v + j * sv;
+    float s[kKeysAtOnce];
+    float m_new = m;
 #pragma unroll
-    for (int e = 0; e < kPerLane; ++e) {
-      const int d = lane + 32 * e;
-      acc[e] = acc[e] * corr + (d < hd ? p * __bfloat162float(vj[d]) : 0.f);
+    for (int u = 0; u < kKeysAtOnce; ++u) {
+      float dot = 0.f;
+#pragma unroll
+      for (int e = 0; e < kPerLane; ++e) dot += qr[e] * __bfloat162float(kv[u][e]);
+      s[u] = WarpSum(dot);
+      if (ok[u]) m_new = fmaxf(m_new, s[u]);
+    }
+    if (m_new == -FLT_MAX) continue;  // no visible key in this group
+    const float corr = __expf(m - m_new);
+    l *= corr;
+#pragma unroll
+    for (int e = 0; e < kPerLane; ++e) acc[e] *= corr;
+#pragma unroll
+    for (int u = 0; u < kKeysAtOnce; ++u) {
+      const float p = ok[u] ? __expf(s[u] - m_new) : 0.f;
+      l += p;
+#pragma unroll
+      for (int e = 0; e < kPerLane; ++e) acc[e] += p * __bfloat162float(vv[u][e]);
     }
     m = m_new;
   }
@@ -168,6 +188,10 @@ __global__ void DecodeWriteKernel(bf16* q, int64_t sq, bf16* k_new, int64_t sk_n
       vd[j] = vn[j];
       vd[j + half] = vn[j + half];
     }
+  }
+  if (!is_q && hd % 2 == 1 && threadIdx.x == 0) {  // an odd head's last element: never rotated
+    kd[hd - 1] = x[hd - 1];
+    vd[hd - 1] = vn[hd - 1];
   }
 }
 
@@ -459,20 +483,32 @@ __global__ void __launch_bounds__(kWarps * 32) AttentionProbsKernel(AttentionArg
   }
   const int64_t nk = KeyCount(a, i);
   float m = -FLT_MAX;
-  for (int64_t j = warp; j < a.num_k; j += kWarps) {
-    float s = -INFINITY;
-    if (j < nk && (a.key_visible == nullptr || a.key_visible[j] != 0)) {
-      const bf16* kj = k + j * a.sk;
-      float dot = 0.f;
+  // kKeysAtOnce keys per warp at a time, their K rows loaded together (one wait for memory per
+  // group, not per key).
+  constexpr int kKeysAtOnce = 8;
+  for (int64_t j0 = warp; j0 < a.num_k; j0 += kWarps * kKeysAtOnce) {
+    bf16 kv[kKeysAtOnce][kPerLane];
+    bool ok[kKeysAtOnce];
+#pragma unroll
+    for (int u = 0; u < kKeysAtOnce; ++u) {
+      const int64_t j = j0 + int64_t{u} * kWarps;
+      ok[u] = j < nk && (a.key_visible == nullptr || a.key_visible[j] != 0);
 #pragma unroll
       for (int e = 0; e < kPerLane; ++e) {
         const int d = lane + 32 * e;
-        if (d < hd) dot += qr[e] * __bfloat162float(kj[d]);
+        kv[u][e] = ok[u] && d < hd ? k[j * a.sk + d] : __float2bfloat16(0.f);
       }
-      s = WarpSum(dot);
-      m = fmaxf(m, s);
     }
-    if (lane == 0) score[j] = s;
+#pragma unroll
+    for (int u = 0; u < kKeysAtOnce; ++u) {
+      const int64_t j = j0 + int64_t{u} * kWarps;
+      float dot = 0.f;
+#pragma unroll
+      for (int e = 0; e < kPerLane; ++e) dot += qr[e] * __bfloat162float(kv[u][e]);
+      const float s = ok[u] ? WarpSum(dot) : -INFINITY;
+      m = fmaxf(m, s);
+      if (lane == 0 && j < a.num_k) score[j] = s;
+    }
   }
   if (lane == 0) red[warp] = m;
   __syncthreads();
