@@ -242,6 +242,51 @@ TEST_F(TinyTokenizerTest, MatchesLibSentencePiece) {
   EXPECT_EQ(mismatches, 0) << "of " << texts.size() << " strings";
 }
 
+// The tiny tokenizer padded to Llama-2's 32000 pieces with UNUSED pieces (the tokenizer of the
+// openvla-7b config-only model directory, tools/lib/tiny_model.h): every text gets the ids the
+// unpadded model gives it, in this tokenizer and in libsentencepiece, and no padding id.
+TEST_F(TinyTokenizerTest, PaddedTo32000PiecesEncodesTheSameIds) {
+  auto padded_proto = tools::PaddedTinyTokenizer(tools::kLlama2TokenizerPieces);
+  ASSERT_TRUE(padded_proto.ok()) << padded_proto.status();
+  auto padded = Tokenizer::FromSerializedProto(*padded_proto);
+  ASSERT_TRUE(padded.ok()) << padded.status();
+  EXPECT_EQ((*padded)->vocab_size(), 32000);
+  EXPECT_EQ((*padded)->vocab_size(), tools::OpenVla7bConfig().action_vocab_size());
+  EXPECT_EQ((*padded)->bos_id(), tok_->bos_id());
+  auto ref = tools::SentencePieceReference::FromSerializedProto(*padded_proto);
+  ASSERT_TRUE(ref.ok()) << ref.status();
+  EXPECT_EQ((*ref)->vocab_size(), 32000);
+
+  std::vector<std::string> texts = tools::TinyTokenizerCorpus();
+  for (std::string& s : StressStrings(2000, 5)) texts.push_back(std::move(s));
+  texts.push_back("<unused_1024> <unused_31999>");  // the padding's own text
+  int mismatches = 0;
+  for (const std::string& text : texts) {
+    auto expected = tok_->Encode(text);
+    auto ours = (*padded)->Encode(text);
+    auto theirs = (*ref)->Encode(text);
+    ASSERT_TRUE(expected.ok() && ours.ok() && theirs.ok()) << text;
+    if ((*ours != *expected || *theirs != *expected) && ++mismatches <= 5) {
+      ADD_FAILURE() << "padded tokenizer encodes \"" << text << "\" differently";
+    }
+    for (int id : *ours) EXPECT_LT(id, tools::kTinyTokenizerPieces) << text;
+  }
+  EXPECT_EQ(mismatches, 0) << "of " << texts.size() << " strings";
+  for (const char* instruction :
+       {"pick up the red bowl and place it on the plate", "Open the top drawer of the cabinet",
+        "put both the ketchup and the milk in the basket"}) {
+    auto expected = tok_->OpenVlaPromptIds(instruction);
+    auto ours = (*padded)->OpenVlaPromptIds(instruction);
+    ASSERT_TRUE(expected.ok() && ours.ok()) << instruction;
+    EXPECT_EQ(*ours, *expected) << instruction;
+  }
+}
+
+TEST(PaddedTinyTokenizerTest, FewerPiecesThanTheTinyModelIsAnError) {
+  EXPECT_EQ(tools::PaddedTinyTokenizer(tools::kTinyTokenizerPieces - 1).status().code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
 TEST(TokenizerLoadTest, RejectsGarbage) {
   EXPECT_FALSE(Tokenizer::FromSerializedProto("not a model").ok());
   EXPECT_FALSE(Tokenizer::FromFile("/nonexistent/tokenizer.model").ok());

@@ -16,6 +16,7 @@
 #include <string>
 #include <vector>
 
+#include "engine/checkpoint/model_config.h"
 #include "engine/checkpoint/safetensors_writer.h"
 #include "engine/checkpoint/tensor_table.h"
 #include "engine/core/dtype.h"
@@ -366,6 +367,106 @@ TEST_F(TinyModelTest, TokenizerMatchesTheTextVocabulary) {
   EXPECT_EQ(cfg.text.vocab_size % 64, 0);
   EXPECT_GT(cfg.text.vocab_size, (*tok)->vocab_size());
   EXPECT_EQ(cfg.action_vocab_size(), (*tok)->vocab_size());
+}
+
+// --- Config-only directories (vla-server --random_weights_seed) ---------------------------
+
+// The names of the files in `dir`, sorted, and their total size.
+std::set<std::string> FileNames(const fs::path& dir, uint64_t* total_bytes) {
+  std::set<std::string> names;
+  *total_bytes = 0;
+  for (const fs::directory_entry& e : fs::directory_iterator(dir)) {
+    names.insert(e.path().filename().string());
+    *total_bytes += fs::file_size(e.path());
+  }
+  return names;
+}
+
+TEST_F(TinyModelTest, ConfigOnlyTinyDirectoryHasTheTinyConfigAndNoWeights) {
+  const fs::path dir = root_ / "c";
+  // An earlier full model in the directory: its weights and statistics go.
+  ASSERT_TRUE(WriteTinyModel(dir.string(), 0, 2).ok());
+  ASSERT_TRUE(WriteConfigOnlyModel(dir.string(), ModelShapes::kTiny).ok());
+  uint64_t bytes = 0;
+  const std::set<std::string> names = FileNames(dir, &bytes);
+  for (const std::string& n : names) {
+    EXPECT_EQ(n.find("safetensors"), std::string::npos) << n;
+    EXPECT_NE(n, "dataset_statistics.json");
+  }
+  EXPECT_TRUE(names.count("config.json") && names.count("tokenizer.model"));
+  auto cfg = checkpoint::LoadOpenVlaConfig(dir.string());
+  ASSERT_TRUE(cfg.ok()) << cfg.status();
+  const checkpoint::OpenVlaConfig tiny = TinyOpenVlaConfig();
+  EXPECT_EQ(cfg->text.hidden_size, tiny.text.hidden_size);
+  EXPECT_EQ(cfg->text.num_hidden_layers, tiny.text.num_hidden_layers);
+  EXPECT_EQ(cfg->text.vocab_size, tiny.text.vocab_size);
+  EXPECT_EQ(cfg->dino.embed_dim, tiny.dino.embed_dim);
+  EXPECT_EQ(cfg->siglip.embed_dim, tiny.siglip.embed_dim);
+  EXPECT_EQ(cfg->norm_stats.size(), 2u);
+  EXPECT_EQ(ReadBytes(dir / "tokenizer.model"), TrainTinyTokenizer().value());
+  const json c = json::parse(ReadBytes(dir / "config.json"));
+  EXPECT_EQ(c["vla_generator"]["shapes"], "tiny");
+}
+
+// The openvla-7b directory: the released config.json's keys and numbers (openvla-spec.md §7),
+// read back by the engine's loader, and a 32000-piece tokenizer; small enough to travel.
+TEST_F(TinyModelTest, ConfigOnlyOpenVla7bDirectoryHasTheFullShapes) {
+  const fs::path dir = root_ / "7b";
+  ASSERT_TRUE(WriteConfigOnlyModel(dir.string(), ModelShapes::kOpenVla7b).ok());
+  uint64_t bytes = 0;
+  EXPECT_EQ(FileNames(dir, &bytes), (std::set<std::string>{"config.json", "tokenizer.model"}));
+  EXPECT_LT(bytes, 4u << 20);
+
+  auto cfg = checkpoint::LoadOpenVlaConfig(dir.string());
+  ASSERT_TRUE(cfg.ok()) << cfg.status();
+  EXPECT_EQ(cfg->dino.embed_dim, 1024);
+  EXPECT_EQ(cfg->dino.depth, 24);
+  EXPECT_EQ(cfg->dino.num_heads, 16);
+  EXPECT_EQ(cfg->dino.num_registers, 4);
+  EXPECT_EQ(cfg->siglip.embed_dim, 1152);
+  EXPECT_EQ(cfg->siglip.depth, 27);
+  EXPECT_EQ(cfg->siglip.mlp_hidden, 4304);
+  EXPECT_EQ(cfg->dino.image_size, 224);
+  EXPECT_EQ(cfg->siglip.patch_size, 14);
+  EXPECT_EQ(cfg->text.hidden_size, 4096);
+  EXPECT_EQ(cfg->text.num_hidden_layers, 32);
+  EXPECT_EQ(cfg->text.num_attention_heads, 32);
+  EXPECT_EQ(cfg->text.num_key_value_heads, 32);
+  EXPECT_EQ(cfg->text.intermediate_size, 11008);
+  EXPECT_EQ(cfg->text.vocab_size, 32064);
+  EXPECT_EQ(cfg->text.pad_token_id, 32000);
+  EXPECT_FLOAT_EQ(cfg->text.rms_norm_eps, 1e-6f);
+  EXPECT_EQ(cfg->pad_to_multiple_of, 64);
+  EXPECT_EQ(cfg->n_action_bins, 256);
+  EXPECT_EQ(cfg->action_vocab_size(), 32000);
+  EXPECT_EQ(cfg->action_dim(), 7);
+  EXPECT_TRUE(cfg->norm_stats.count("bridge_orig"));
+  const checkpoint::OpenVlaConfig expected = OpenVla7bConfig();
+  EXPECT_EQ(cfg->text.vocab_size, expected.text.vocab_size);
+  EXPECT_EQ(cfg->norm_stats.size(), expected.norm_stats.size());
+
+  // As released: a minimal text_config and the towers named by timm_model_ids only.
+  const json c = json::parse(ReadBytes(dir / "config.json"));
+  EXPECT_EQ(c["text_config"], json({{"model_type", "llama"},
+                                    {"pad_token_id", 32000},
+                                    {"torch_dtype", "bfloat16"},
+                                    {"vocab_size", 32064}}));
+  EXPECT_FALSE(c.contains("vla_vision_configs"));
+  EXPECT_EQ(c["timm_model_ids"],
+            json({"vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"}));
+  EXPECT_EQ(c["pad_token_id"], 32000);
+  EXPECT_EQ(c["vla_generator"]["shapes"], "openvla-7b");
+
+  auto tok = tokenizer::Tokenizer::FromFile((dir / "tokenizer.model").string());
+  ASSERT_TRUE(tok.ok()) << tok.status();
+  EXPECT_EQ((*tok)->vocab_size(), cfg->action_vocab_size());
+}
+
+TEST(ModelShapesTest, ParsesTheTwoNames) {
+  EXPECT_EQ(ParseModelShapes("tiny").value(), ModelShapes::kTiny);
+  EXPECT_EQ(ParseModelShapes("openvla-7b").value(), ModelShapes::kOpenVla7b);
+  EXPECT_EQ(ParseModelShapes("7b").status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_FALSE(WriteConfigOnlyModel("", ModelShapes::kTiny).ok());
 }
 
 // --- SafetensorsWriter ------------------------------------------------------------------------

@@ -42,17 +42,20 @@ void PutFloat(int field, float f, std::string* out) {
   for (int i = 0; i < 4; ++i) out->push_back(static_cast<char>((u >> (8 * i)) & 0xff));
 }
 
+// One ModelProto.pieces entry.
+void PutPiece(const SpPiece& p, std::string* out) {
+  std::string piece;
+  PutBytes(1, p.piece, &piece);
+  PutFloat(2, p.score, &piece);
+  PutInt(3, static_cast<int>(p.type), &piece);
+  PutBytes(1, piece, out);  // ModelProto.pieces
+}
+
 }  // namespace
 
 std::string SerializeBpeModelProto(const SpModel& m) {
   std::string out;
-  for (const SpPiece& p : m.pieces) {
-    std::string piece;
-    PutBytes(1, p.piece, &piece);
-    PutFloat(2, p.score, &piece);
-    PutInt(3, static_cast<int>(p.type), &piece);
-    PutBytes(1, piece, &out);  // ModelProto.pieces
-  }
+  for (const SpPiece& p : m.pieces) PutPiece(p, &out);
 
   std::string trainer;
   PutInt(3, 2, &trainer);  // model_type = BPE
@@ -71,6 +74,15 @@ std::string SerializeBpeModelProto(const SpModel& m) {
   PutInt(5, m.escape_whitespaces ? 1 : 0, &normalizer);
   PutBytes(3, normalizer, &out);  // ModelProto.normalizer_spec
   return out;
+}
+
+std::string AppendPieces(std::string model_proto, const std::vector<SpPiece>& pieces,
+                         int vocab_size) {
+  for (const SpPiece& p : pieces) PutPiece(p, &model_proto);
+  std::string trainer;
+  PutInt(4, vocab_size, &trainer);
+  PutBytes(2, trainer, &model_proto);  // merged into ModelProto.trainer_spec
+  return model_proto;
 }
 
 }  // namespace vla::tools

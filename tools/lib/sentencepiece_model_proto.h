@@ -53,4 +53,12 @@ struct SpModel {
 // Serializes a BPE ModelProto (TrainerSpec.model_type = BPE, vocab_size = pieces.size()).
 std::string SerializeBpeModelProto(const SpModel& model);
 
+// `model_proto` (a serialized ModelProto) with `pieces` appended after its own pieces (their ids
+// follow the existing ones) and TrainerSpec.vocab_size set to `vocab_size`; nothing else
+// changes. Written by protobuf's merge rules rather than by re-encoding: a repeated field's
+// entries concatenate in wire order wherever they occur, and a second occurrence of a singular
+// message field (trainer_spec) is merged into the first, field by field.
+std::string AppendPieces(std::string model_proto, const std::vector<SpPiece>& pieces,
+                         int vocab_size);
+
 }  // namespace vla::tools

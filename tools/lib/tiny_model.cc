@@ -195,25 +195,9 @@ ordered_json VisionJson(const checkpoint::VisionTowerConfig& c) {
           {"layer_scale", c.layer_scale}, {"taken_block", c.taken_block}};
 }
 
-ordered_json ConfigJson(const checkpoint::OpenVlaConfig& c, uint64_t seed) {
-  const checkpoint::LlamaConfig& t = c.text;
-  ordered_json text = {{"model_type", "llama"},
-                       {"hidden_size", t.hidden_size},
-                       {"intermediate_size", t.intermediate_size},
-                       {"num_hidden_layers", t.num_hidden_layers},
-                       {"num_attention_heads", t.num_attention_heads},
-                       {"num_key_value_heads", t.num_key_value_heads},
-                       {"rms_norm_eps", 1e-6},
-                       {"rope_theta", 10000.0},
-                       {"max_position_embeddings", t.max_position_embeddings},
-                       {"vocab_size", t.vocab_size},
-                       {"hidden_act", "silu"},
-                       {"attention_bias", false},
-                       {"tie_word_embeddings", false},
-                       {"bos_token_id", t.bos_token_id},
-                       {"eos_token_id", t.eos_token_id},
-                       {"pad_token_id", t.pad_token_id},
-                       {"torch_dtype", "bfloat16"}};
+// The top-level keys of openvla-7b's config.json (openvla-spec.md §7.3) for `c`, with `text` as
+// the text_config and the statistics of ConfigStats() as norm_stats.
+ordered_json TopLevelJson(const checkpoint::OpenVlaConfig& c, ordered_json text) {
   ordered_json norm_stats = ordered_json::object();
   for (const DatasetStats& s : ConfigStats()) norm_stats[s.key] = StatsJson(s);
   return {
@@ -233,16 +217,54 @@ ordered_json ConfigJson(const checkpoint::OpenVlaConfig& c, uint64_t seed) {
       {"image_sizes", {c.dino.image_size, c.siglip.image_size}},
       {"image_resize_strategy", "resize-naive"},
       {"llm_max_length", 2048},
-      {"pad_token_id", t.pad_token_id},
+      {"pad_token_id", c.text.pad_token_id},
       {"pad_to_multiple_of", c.pad_to_multiple_of},
       {"n_action_bins", c.n_action_bins},
       {"output_projector_states", false},
       {"torch_dtype", "bfloat16"},
-      {"text_config", text},
+      {"text_config", std::move(text)},
       {"norm_stats", norm_stats},
-      {"vla_vision_configs", {VisionJson(c.dino), VisionJson(c.siglip)}},
-      {"vla_generator", {{"tool", "vla-make-tiny-model"}, {"seed", seed}}},
   };
+}
+
+// The tiny model's config.json: every text_config key spelled out and the towers in
+// vla_vision_configs (the loader cannot infer head counts from the weights), then `generator`.
+ordered_json ConfigJson(const checkpoint::OpenVlaConfig& c, ordered_json generator) {
+  const checkpoint::LlamaConfig& t = c.text;
+  ordered_json text = {{"model_type", "llama"},
+                       {"hidden_size", t.hidden_size},
+                       {"intermediate_size", t.intermediate_size},
+                       {"num_hidden_layers", t.num_hidden_layers},
+                       {"num_attention_heads", t.num_attention_heads},
+                       {"num_key_value_heads", t.num_key_value_heads},
+                       {"rms_norm_eps", 1e-6},
+                       {"rope_theta", 10000.0},
+                       {"max_position_embeddings", t.max_position_embeddings},
+                       {"vocab_size", t.vocab_size},
+                       {"hidden_act", "silu"},
+                       {"attention_bias", false},
+                       {"tie_word_embeddings", false},
+                       {"bos_token_id", t.bos_token_id},
+                       {"eos_token_id", t.eos_token_id},
+                       {"pad_token_id", t.pad_token_id},
+                       {"torch_dtype", "bfloat16"}};
+  ordered_json j = TopLevelJson(c, std::move(text));
+  j["vla_vision_configs"] = {VisionJson(c.dino), VisionJson(c.siglip)};
+  j["vla_generator"] = std::move(generator);
+  return j;
+}
+
+// openvla-7b's config.json as released: the minimal text_config that transformers saved (the
+// LlamaConfig defaults are Llama-2-7B's), the towers implied by timm_model_ids; then `generator`.
+ordered_json OpenVla7bConfigJson(ordered_json generator) {
+  const checkpoint::OpenVlaConfig c = OpenVla7bConfig();
+  ordered_json text = {{"model_type", "llama"},
+                       {"pad_token_id", c.text.pad_token_id},
+                       {"torch_dtype", "bfloat16"},
+                       {"vocab_size", c.text.vocab_size}};
+  ordered_json j = TopLevelJson(c, std::move(text));
+  j["vla_generator"] = std::move(generator);
+  return j;
 }
 
 absl::Status WriteJson(const fs::path& path, const ordered_json& j) {
@@ -438,7 +460,57 @@ absl::Status WriteTinyModel(const std::string& dir, uint64_t seed, int shards) {
   RETURN_IF_ERROR(
       WriteJson(out / "dataset_statistics.json", {{ExtraStats().key, StatsJson(ExtraStats())}}));
   RETURN_IF_ERROR(WriteTokenizerSideFiles(out, config.text));
-  return WriteJson(out / "config.json", ConfigJson(config, seed));
+  return WriteJson(out / "config.json",
+                   ConfigJson(config, {{"tool", "vla-make-tiny-model"}, {"seed", seed}}));
+}
+
+absl::StatusOr<ModelShapes> ParseModelShapes(std::string_view name) {
+  if (name == "tiny") return ModelShapes::kTiny;
+  if (name == "openvla-7b") return ModelShapes::kOpenVla7b;
+  return absl::InvalidArgumentError(
+      absl::StrCat("unknown shapes \"", std::string(name), "\" (expected tiny or openvla-7b)"));
+}
+
+checkpoint::OpenVlaConfig OpenVla7bConfig() {
+  checkpoint::OpenVlaConfig c;
+  c.dino = checkpoint::Dinov2Large224Reg4();
+  c.siglip = checkpoint::SiglipSo400m224();
+  c.text = checkpoint::LlamaConfig();  // Llama-2-7B
+  c.pad_to_multiple_of = 64;
+  c.text.pad_token_id = kLlama2TokenizerPieces;
+  c.text.vocab_size = kLlama2TokenizerPieces + c.pad_to_multiple_of;  // 32064
+  c.n_action_bins = 256;
+  for (const DatasetStats& s : ConfigStats()) {
+    checkpoint::ActionStats& a = c.norm_stats[s.key];
+    a.q01 = s.q01;
+    a.q99 = s.q99;
+    a.mask = {true, true, true, true, true, true, false};
+  }
+  return c;
+}
+
+absl::Status WriteConfigOnlyModel(const std::string& dir, ModelShapes shapes) {
+  if (dir.empty()) return absl::InvalidArgumentError("config-only model: empty output directory");
+  const fs::path out(dir);
+  std::error_code ec;
+  fs::create_directories(out, ec);
+  if (ec) return absl::InternalError(absl::StrCat("cannot create ", dir, ": ", ec.message()));
+  // config.json marks a complete directory: remove it first so an interrupted run leaves none.
+  fs::remove(out / "config.json", ec);
+  RETURN_IF_ERROR(RemoveStaleWeights(out));
+  if (!fs::remove(out / "dataset_statistics.json", ec) && ec) {
+    return absl::InternalError(
+        absl::StrCat("cannot remove ", dir, "/dataset_statistics.json: ", ec.message()));
+  }
+  const bool is_7b = shapes == ModelShapes::kOpenVla7b;
+  ASSIGN_OR_RETURN(const std::string tokenizer,
+                   is_7b ? PaddedTinyTokenizer(kLlama2TokenizerPieces) : TrainTinyTokenizer());
+  RETURN_IF_ERROR(checkpoint::WriteFileAtomically((out / "tokenizer.model").string(), tokenizer));
+  const ordered_json generator = {{"tool", "vla-make-tiny-model"},
+                                  {"shapes", is_7b ? "openvla-7b" : "tiny"},
+                                  {"weights", "none: vla-server --random_weights_seed"}};
+  return WriteJson(out / "config.json", is_7b ? OpenVla7bConfigJson(generator)
+                                              : ConfigJson(TinyOpenVlaConfig(), generator));
 }
 
 }  // namespace vla::tools

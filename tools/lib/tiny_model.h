@@ -41,8 +41,10 @@
 
 #include <cstdint>
 #include <string>
+#include <string_view>
 
 #include "absl/status/status.h"
+#include "absl/status/statusor.h"
 #include "engine/checkpoint/model_config.h"
 
 namespace vla::tools {
@@ -67,6 +69,29 @@ checkpoint::OpenVlaConfig TinyOpenVlaConfig();
 // index of an earlier run in `dir` are removed; config.json is written last, so its presence
 // means the directory is complete. `shards` must be in [1, number of tensors].
 absl::Status WriteTinyModel(const std::string& dir, uint64_t seed, int shards);
+
+// The shapes a config-only directory is written at: the tiny model's or openvla-7b's.
+enum class ModelShapes { kTiny, kOpenVla7b };
+// "tiny" or "openvla-7b"; InvalidArgument naming both otherwise.
+absl::StatusOr<ModelShapes> ParseModelShapes(std::string_view name);
+
+// The released openvla-7b configuration (openvla-spec.md §7.1-§7.3): DINOv2 ViT-L/14 with 4
+// registers + SigLIP So400m/14 at 224 px, Llama-2-7B (hidden 4096, 32 layers, 32 heads and KV
+// heads, MLP 11008, rms_norm_eps 1e-6), text vocab 32064 (32000 pieces + <PAD> 32000, padded to
+// a multiple of 64), 256 action bins; norm_stats "bridge_orig" and "fractal20220817_data" (the
+// tiny model's plausible statistics, not the released numbers).
+checkpoint::OpenVlaConfig OpenVla7bConfig();
+
+// Writes a model directory without weights, for vla-server --random_weights_seed (the weights
+// are generated on the backend): `dir` (created if needed) gets exactly
+//   config.json       at `shapes`; for kOpenVla7b the released file's keys with its minimal
+//                     text_config (the towers implied by timm_model_ids), for kTiny
+//                     WriteTinyModel's; "vla_generator" says {"tool", "shapes", "weights"}
+//   tokenizer.model   TrainTinyTokenizer(), for kOpenVla7b padded to kLlama2TokenizerPieces
+//                     (PaddedTinyTokenizer), so its pieces are the config's action vocabulary
+// Weight files, their index and dataset_statistics.json of an earlier run in `dir` are removed
+// (they would otherwise be read: statistics override norm_stats). config.json is written last.
+absl::Status WriteConfigOnlyModel(const std::string& dir, ModelShapes shapes);
 
 // The attention sharpness tau of head `head` in decoder layer `layer` of the model of `seed`
 // (see above): 1 for layer < kTinyBroadLayers, else in [kTinySharpnessMin, kTinySharpnessMax).

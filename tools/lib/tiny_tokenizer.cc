@@ -8,10 +8,13 @@
 
 #include <memory>
 #include <string_view>
+#include <vector>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
+#include "engine/core/status_macros.h"
 #include "engine/tokenizer/tokenizer.h"
+#include "tools/lib/sentencepiece_model_proto.h"
 
 namespace vla::tools {
 namespace {
@@ -166,6 +169,32 @@ absl::StatusOr<std::string> TrainTinyTokenizer() {
   }
   if ((*tok)->PieceToId(kSpacePiece) < 0) {
     return absl::InternalError("tiny tokenizer has no \"\xE2\x96\x81\" piece");
+  }
+  return model;
+}
+
+absl::StatusOr<std::string> PaddedTinyTokenizer(int pieces) {
+  if (pieces < kTinyTokenizerPieces) {
+    return absl::InvalidArgumentError(absl::StrCat("padded tokenizer: ", pieces,
+                                                   " pieces is fewer than the tiny model's ",
+                                                   kTinyTokenizerPieces));
+  }
+  ASSIGN_OR_RETURN(std::string model, TrainTinyTokenizer());
+  std::vector<SpPiece> unused;
+  unused.reserve(pieces - kTinyTokenizerPieces);
+  for (int id = kTinyTokenizerPieces; id < pieces; ++id) {
+    unused.push_back({absl::StrCat("<unused_", id, ">"), 0.0f, SpPieceType::kUnused});
+  }
+  model = AppendPieces(std::move(model), unused, pieces);
+  absl::StatusOr<std::unique_ptr<tokenizer::Tokenizer>> tok =
+      tokenizer::Tokenizer::FromSerializedProto(model);
+  if (!tok.ok()) {
+    return absl::InternalError(
+        absl::StrCat("padded tokenizer does not load: ", tok.status().ToString()));
+  }
+  if ((*tok)->vocab_size() != pieces) {
+    return absl::InternalError(
+        absl::StrCat("padded tokenizer has ", (*tok)->vocab_size(), " pieces, expected ", pieces));
   }
   return model;
 }
