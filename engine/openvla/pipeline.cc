@@ -25,28 +25,62 @@ int64_t AutoKvBudget(int64_t available) {
   return available > reserve ? available - reserve : 0;
 }
 
-absl::StatusOr<std::unique_ptr<Pipeline>> Pipeline::Create(const PipelineOptions& options,
-                                                           std::unique_ptr<Backend> backend) {
-  if (backend == nullptr) return absl::InvalidArgumentError("no backend");
-  std::unique_ptr<Pipeline> p(new Pipeline());
-  p->backend_ = std::move(backend);
-  ASSIGN_OR_RETURN(p->model_, OpenVlaModel::Create(options.model_dir, p->backend_.get()));
-  const std::string tok = (std::filesystem::path(options.model_dir) / "tokenizer.model").string();
-  ASSIGN_OR_RETURN(p->tokenizer_, tokenizer::Tokenizer::FromFile(tok));
-  const auto& cfg = p->model_->config();
-  if (p->tokenizer_->vocab_size() != cfg.action_vocab_size()) {
+namespace {
+
+// The checks of a model directory that need no weights: the tokenizer's pieces are the action
+// vocabulary and the statistics have OpenVLA's 7 action dimensions (INVALID_ARGUMENT otherwise).
+absl::Status CheckTokenizerAndActions(const checkpoint::OpenVlaConfig& cfg,
+                                      const tokenizer::Tokenizer& tok) {
+  if (tok.vocab_size() != cfg.action_vocab_size()) {
     return absl::InvalidArgumentError(absl::StrCat(
-        "tokenizer has ", p->tokenizer_->vocab_size(), " pieces but the config's action vocabulary (",
+        "tokenizer has ", tok.vocab_size(), " pieces but the config's action vocabulary (",
         "text vocab - pad_to_multiple_of) is ", cfg.action_vocab_size()));
   }
   if (cfg.action_dim() != kActionTokens) {
     return absl::InvalidArgumentError(
         absl::StrCat("statistics have ", cfg.action_dim(), " action dimensions; OpenVLA decodes 7"));
   }
+  return absl::OkStatus();
+}
+
+// The weights `options` ask for on `backend`: the safetensors of model_dir, or generated from
+// random_weights_seed when it is set.
+absl::StatusOr<std::unique_ptr<OpenVlaModel>> LoadWeights(const PipelineOptions& options,
+                                                          const checkpoint::OpenVlaConfig& cfg,
+                                                          Backend* backend) {
+  if (options.random_weights_seed.has_value()) {
+    return OpenVlaModel::CreateRandom(cfg, backend, *options.random_weights_seed);
+  }
+  ASSIGN_OR_RETURN(std::unique_ptr<checkpoint::Checkpoint> ckpt,
+                   checkpoint::Checkpoint::OpenDir(options.model_dir));
+  return OpenVlaModel::Create(cfg, *ckpt, backend);
+}
+
+// ModelInfo::weights for `options`.
+std::string WeightsDescription(const PipelineOptions& options) {
+  if (!options.random_weights_seed.has_value()) return "checkpoint";
+  return absl::StrCat("random (seed ", *options.random_weights_seed, ")");
+}
+
+}  // namespace
+
+// The cheap checks (budget, config, tokenizer, statistics) come before the weights, which take
+// minutes at the 7B shapes.
+absl::StatusOr<std::unique_ptr<Pipeline>> Pipeline::Create(const PipelineOptions& options,
+                                                           std::unique_ptr<Backend> backend) {
+  if (backend == nullptr) return absl::InvalidArgumentError("no backend");
   if (options.kv_budget_bytes < 0) {
     return absl::InvalidArgumentError(absl::StrCat("KV cache budget ", options.kv_budget_bytes,
                                                    " bytes: must be >= 0 (0 = auto)"));
   }
+  ASSIGN_OR_RETURN(const checkpoint::OpenVlaConfig cfg,
+                   checkpoint::LoadOpenVlaConfig(options.model_dir));
+  std::unique_ptr<Pipeline> p(new Pipeline());
+  const std::string tok = (std::filesystem::path(options.model_dir) / "tokenizer.model").string();
+  ASSIGN_OR_RETURN(p->tokenizer_, tokenizer::Tokenizer::FromFile(tok));
+  RETURN_IF_ERROR(CheckTokenizerAndActions(cfg, *p->tokenizer_));
+  p->backend_ = std::move(backend);
+  ASSIGN_OR_RETURN(p->model_, LoadWeights(options, cfg, p->backend_.get()));
   int64_t budget = options.kv_budget_bytes;
   if (budget == 0) {  // auto, now that the weights are resident
     RETURN_IF_ERROR(p->backend_->Synchronize());
@@ -67,6 +101,7 @@ absl::StatusOr<std::unique_ptr<Pipeline>> Pipeline::Create(const PipelineOptions
   ModelInfo& info = p->info_;
   info.model_dir = options.model_dir;
   info.device = p->backend_->name();
+  info.weights = WeightsDescription(options);
   info.dino_dim = cfg.dino.embed_dim;
   info.siglip_dim = cfg.siglip.embed_dim;
   info.llm_hidden = cfg.text.hidden_size;

@@ -6,6 +6,7 @@
 
 #include <array>
 #include <memory>
+#include <optional>
 #include <span>
 #include <string>
 #include <vector>
@@ -23,6 +24,13 @@ inline constexpr int kActionTokens = 7;
 
 struct PipelineOptions {
   std::string model_dir;
+  // Unset: the weights are the safetensors of model_dir (OpenVlaModel::Create). Set: no weight
+  // file is read; every weight is generated on the backend from this seed
+  // (OpenVlaModel::CreateRandom) at the shapes of model_dir/config.json, so model_dir needs only
+  // config.json and tokenizer.model. For benchmarks on machines the checkpoint cannot reach: the
+  // actions are meaningless. Every other check (tokenizer vocabulary, action dimensions, KV
+  // budget) is the same either way.
+  std::optional<uint64_t> random_weights_seed;
   // Byte budget of all sessions' KV caches. 0 = auto: what the backend can still allocate once
   // the weights are loaded (Backend::AvailableMemoryBytes) less a reserve for activations and
   // workspaces, kAutoKvReserveBytes or a tenth of it, whichever is more.
@@ -35,6 +43,7 @@ int64_t AutoKvBudget(int64_t available);
 struct ModelInfo {
   std::string model_dir;
   std::string device;
+  std::string weights;  // "checkpoint", or "random (seed N)" (PipelineOptions::random_weights_seed)
   int dino_dim = 0, siglip_dim = 0, llm_hidden = 0, llm_layers = 0, llm_heads = 0, vocab = 0;
   int action_dim = 0;
   std::vector<std::string> unnorm_keys;
