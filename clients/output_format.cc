@@ -78,6 +78,7 @@ json ModelInfoToJson(const vla::v1::GetModelInfoResponse& info) {
   json j = json::object();
   j["model_name"] = info.model_name();
   j["model_dir"] = info.model_dir();
+  j["weights"] = info.weights();
   j["device"] = info.device();
   j["dtype"] = info.dtype();
   j["vision_dim"] = info.vision_dim();
@@ -118,6 +119,7 @@ std::string StepTableRow(const vla::v1::StepResponse& step) {
 std::string FormatModelInfo(const vla::v1::GetModelInfoResponse& info) {
   std::string out;
   absl::StrAppendFormat(&out, "model           %s (%s)\n", info.model_name(), info.model_dir());
+  if (!info.weights().empty()) absl::StrAppendFormat(&out, "weights         %s\n", info.weights());
   absl::StrAppendFormat(&out, "device          %s  dtype %s\n", info.device(), info.dtype());
   absl::StrAppendFormat(&out, "vision dim      %u  visual tokens %u  image %ux%u\n",
                         info.vision_dim(), info.num_visual_tokens(), info.image_size(),

@@ -9,10 +9,12 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <optional>
 #include <thread>
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "engine/backend.h"
@@ -30,6 +32,12 @@
 
 ABSL_FLAG(std::string, model, VLA_DEFAULT_MODEL_DIR,
           "checkpoint directory (HF OpenVLA format); default: the embedded tiny model");
+ABSL_FLAG(std::string, random_weights_seed, "",
+          "empty: load the checkpoint of --model. A number N: generate random weights from seed N "
+          "on the device instead, at the shapes of --model's config.json (--model then needs "
+          "only config.json and tokenizer.model, e.g. vla-make-tiny-model --config_only "
+          "--shapes=openvla-7b); for benchmarks where the checkpoint cannot go: the actions are "
+          "meaningless");
 ABSL_FLAG(std::string, listen, "127.0.0.1:50051", "gRPC address HOST:PORT (port 0 picks one)");
 ABSL_FLAG(std::string, metrics_listen, "127.0.0.1:9464",
           "Prometheus /metrics address HOST:PORT (port 0 picks one; empty disables)");
@@ -135,12 +143,27 @@ absl::StatusOr<vla::server::Authenticator> LoadAuthenticator(size_t* num_tokens)
   return vla::server::Authenticator(*tokens);
 }
 
+// --random_weights_seed: unset when empty, else the seed (InvalidArgument unless a uint64).
+absl::StatusOr<std::optional<uint64_t>> RandomWeightsSeedFromFlag() {
+  const std::string text = absl::GetFlag(FLAGS_random_weights_seed);
+  if (text.empty()) return std::nullopt;
+  uint64_t seed = 0;
+  if (!absl::SimpleAtoi(text, &seed)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--random_weights_seed=", text, ": expected an unsigned 64-bit integer (or empty)"));
+  }
+  return seed;
+}
+
 absl::StatusOr<std::unique_ptr<vla::openvla::Pipeline>> LoadPipeline(
     vla::openvla::PipelineOptions* options) {
+  absl::StatusOr<std::optional<uint64_t>> seed = RandomWeightsSeedFromFlag();
+  if (!seed.ok()) return seed.status();
   absl::StatusOr<std::unique_ptr<vla::Backend>> backend =
       vla::MakeBackendFromSpec(absl::GetFlag(FLAGS_device));
   if (!backend.ok()) return backend.status();
   options->model_dir = absl::GetFlag(FLAGS_model);
+  options->random_weights_seed = *seed;
   options->kv_budget_bytes = absl::GetFlag(FLAGS_kv_cache_budget_bytes);
   return vla::openvla::Pipeline::Create(*options, std::move(*backend));
 }
@@ -197,9 +220,14 @@ absl::StatusOr<std::unique_ptr<grpc::Server>> StartGrpc(
 void PrintBanner(const std::string& grpc_addr, const vla::openvla::PipelineOptions& popts,
                  const vla::server::EngineWorker& worker, const vla::server::Metrics& metrics,
                  int64_t kv_budget, size_t num_tokens) {
-  std::fprintf(stderr, "vla-server: serving %s on %s (model %s, device %s), metrics on %s\n",
+  std::fprintf(stderr,
+               "vla-server: serving %s on %s (model %s, weights %s, device %s), metrics on %s\n",
                "vla.v1.PolicyService", grpc_addr.c_str(), popts.model_dir.c_str(),
-               worker.model_info().device.c_str(), metrics.bound_address().c_str());
+               worker.model_info().weights.c_str(), worker.model_info().device.c_str(),
+               metrics.bound_address().c_str());
+  if (popts.random_weights_seed.has_value()) {
+    std::fprintf(stderr, "vla-server: random weights: the actions are meaningless\n");
+  }
   std::fprintf(stderr, "vla-server: KV cache budget %.2f GiB%s\n",
                static_cast<double>(kv_budget) / (1LL << 30),
                popts.kv_budget_bytes == 0 ? " (auto)" : "");

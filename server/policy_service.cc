@@ -94,6 +94,7 @@ void PolicyServiceImpl::FillModelInfo(pb::GetModelInfoResponse* resp) const {
   const openvla::ModelInfo& m = worker_->model_info();
   resp->set_model_name(options_.model_name);
   resp->set_model_dir(m.model_dir);
+  resp->set_weights(m.weights);
   resp->set_device(m.device);
   resp->set_vision_dim(m.dino_dim + m.siglip_dim);
   resp->set_llm_hidden_dim(m.llm_hidden);

@@ -294,12 +294,13 @@ TEST_F(HardeningE2eTest, ConcurrentUnarySessionsAndAStreamAllSucceed) {
 // --help lists the flags the program defines (it used to print "No flags matched").
 TEST_F(HardeningE2eTest, HelpOfEveryBinaryListsItsOwnFlags) {
   const std::vector<std::pair<std::string, std::vector<std::string>>> binaries = {
-      {"vla-server", {"--model", "--listen", "--session_ttl_seconds", "--max_batch"}},
+      {"vla-server",
+       {"--model", "--random_weights_seed", "--listen", "--session_ttl_seconds", "--max_batch"}},
       {"vla-client", {"--server", "--instruction", "--steps"}},
       {"vla-loadgen", {"--server", "--sessions", "--steps"}},
       {"vla-bench", {"--device", "--batch"}},
       {"vla-kernel-bench", {"--device", "--iters"}},
-      {"vla-make-tiny-model", {"--out", "--seed"}},
+      {"vla-make-tiny-model", {"--out", "--seed", "--config_only", "--shapes"}},
       {"vla-llama2-tokenizer-from-json", {"--in", "--out"}},
   };
   for (const auto& [name, flags] : binaries) {

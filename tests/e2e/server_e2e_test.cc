@@ -302,6 +302,7 @@ TEST_F(ServerE2eTest, ClientReportsRpcErrorsWithCodeAndNonZeroExit) {
 TEST_F(ServerE2eTest, ModelInfoDescribesTheModelAndPredictWorks) {
   EXPECT_FALSE(info_.model_name().empty());
   EXPECT_FALSE(info_.model_dir().empty());
+  EXPECT_EQ(info_.weights(), "checkpoint");  // no --random_weights_seed
   EXPECT_FALSE(info_.device().empty());
   EXPECT_GT(info_.vision_dim(), 0u);
   EXPECT_GT(info_.llm_hidden_dim(), 0u);
