@@ -18,6 +18,8 @@
 #   anchor  python3 tests/bench/torch_anchor.py (timm + transformers, dynamic and static cache)
 #   episode vla-server --device=cuda on the embedded tiny model + vla-client episode --json
 #   device_fault  vla-server --debug_inject_fault=device_lost@2: UNAVAILABLE, exit status 3
+#   loadgen vla-loadgen, 32 sessions x 10 steps (none, InfoEntropy; isolation checked) against
+#           vla-server at OpenVLA-7B shapes with random weights (merged into bench.json)
 #   profile ncu: every kernel's duration in one eager batch-1 step, grouped (tests/bench/ncu_summary.py)
 #   sanitizer  compute-sanitizer (memcheck) on vla_ops_tests, then on vla_golden_tests if time
 #              is left; meanwhile the CPU-side unit/selection/server/e2e tests run normally
@@ -358,6 +360,52 @@ device_fault() {
 export -f device_fault
 run_step device_fault 40 device_fault
 
+# --- 32 concurrent sessions against the GPU server at OpenVLA-7B shapes (random weights) ---------
+loadgen() {
+  local dir="$WORK/openvla-7b-random" ready="$WORK/lg_ready.json" pid addr policy rc=0
+  vrun "$BIN/vla-make-tiny-model" --out "$dir" --config_only --shapes=openvla-7b || return 1
+  LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$BIN/vla-server" \
+    --device="${SERVER_DEVICE:-cuda}" --model="$dir" --random_weights_seed=1 --max_batch=32 \
+    --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 --ready_file="$ready" \
+    >"$WORK/lg_server.log" 2>&1 &
+  pid=$!
+  for _ in $(seq 1 240); do
+    [[ -f "$ready" ]] && break
+    kill -0 "$pid" 2>/dev/null || break
+    sleep 0.5
+  done
+  if [[ ! -f "$ready" ]]; then
+    echo "server did not become ready"; cat "$WORK/lg_server.log"; kill -9 "$pid" 2>/dev/null; return 1
+  fi
+  addr=$(sed -n 's/.*"grpc": "\([^"]*\)".*/\1/p' "$ready")
+  for policy in none infoentropy; do
+    vrun "$BIN/vla-loadgen" --server="$addr" --sessions="${LOADGEN_SESSIONS:-32}" \
+      --steps="${LOADGEN_STEPS:-10}" --frames=synthetic --policy="$policy" --check_isolation \
+      --progress=false --deadline_s=100 --json="$WORK/loadgen_$policy.json" | tail -n 25 || rc=1
+  done
+  kill -INT "$pid" 2>/dev/null
+  for _ in $(seq 1 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
+  kill -9 "$pid" 2>/dev/null
+  echo "--- server log"; tail -n 15 "$WORK/lg_server.log"
+  python3 - "$OUT/bench.json" "$WORK" <<'PY'
+import json, os, sys
+main_path, work = sys.argv[1], sys.argv[2]
+try:
+    main = json.load(open(main_path))
+except (OSError, ValueError):
+    main = {"note": "the main bench wrote no JSON"}
+main["loadgen"] = {}
+for policy in ("none", "infoentropy"):
+    f = os.path.join(work, "loadgen_%s.json" % policy)
+    if os.path.exists(f):
+        main["loadgen"][policy] = json.load(open(f))
+json.dump(main, open(main_path, "w"), indent=1)
+PY
+  return $rc
+}
+export -f loadgen
+run_step loadgen 150 loadgen
+
 # --- where the device time of one batch-1 step goes: Nsight Compute's duration of every kernel ---
 # Eager (no graphs) so each kernel is its own launch; the weights' RandomFill kernels are left out
 # by name; one untimed-warmup step (--warmup=0 --steps=1): the first launch of each product pays
@@ -472,6 +520,16 @@ if b:
             print(f"  {key[9:]:32} B={r['batch']:<3} step {r['step_ms']['p50']:8.2f}  vision "
                   f"{stage(r, 'vision_and_projector'):6.2f}  prefill {stage(r, 'prefill'):6.2f}  "
                   f"decode {stage(r, 'decode_total'):6.2f}")
+    for policy, r in (b.get("loadgen") or {}).items():
+        lat = r.get("latency_ms", {})
+        e2e, ovh = lat.get("end_to_end", {}), lat.get("server_overhead", {})
+        iso = r.get("isolation", {})
+        print(f"  loadgen {policy:12} {r.get('sessions')} sessions x {r.get('steps_per_session')}: "
+              f"{r.get('steps_per_s', 0):.1f} steps/s, e2e p50 {e2e.get('p50', 0):.1f} p99 "
+              f"{e2e.get('p99', 0):.1f} ms, overhead p50 {ovh.get('p50', 0):.2f} ms, reuse "
+              f"{r.get('mean_reuse_ratio', 0):.3f}, errors {r.get('errors', {}).get('total')}, "
+              f"isolation {iso.get('compared_steps')} compared, "
+              f"{len(iso.get('mismatches') or [])} mismatches")
     kv = b.get("kv", {})
     print(f"  KV {kv.get('bytes_per_session')} B/session; {kv.get('sessions_in_card_memory_after_weights')} sessions fit next to the weights in 80 GB (derived)")
 a = load("torch_anchor.json")
