@@ -363,7 +363,7 @@ run_step device_fault 40 device_fault
 # --- 32 concurrent sessions against the GPU server at OpenVLA-7B shapes (random weights) ---------
 loadgen() {
   local dir="$WORK/openvla-7b-random" ready="$WORK/lg_ready.json" pid addr policy rc=0
-  vrun "$BIN/vla-make-tiny-model" --out "$dir" --config_only --shapes=openvla-7b || return 1
+  vrun "$BIN/vla-make-tiny-model" --out "$dir" --config_only --shapes="${LOADGEN_SHAPES:-openvla-7b}" || return 1
   LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$BIN/vla-server" \
     --device="${SERVER_DEVICE:-cuda}" --model="$dir" --random_weights_seed=1 --max_batch=32 \
     --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 --ready_file="$ready" \
@@ -410,23 +410,28 @@ run_step loadgen 150 loadgen
 # Eager (no graphs) so each kernel is its own launch; the weights' RandomFill kernels are left out
 # by name; one untimed-warmup step (--warmup=0 --steps=1): the first launch of each product pays
 # cuBLASLt's host-side planning, never kernel time.
-profile() {
+profile() {  # profile REUSE WARMUP KERNELS
   local ncu
   ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda/bin/ncu 2>/dev/null | head -n 1)
   [[ -n "$ncu" ]] || { echo "ncu not found"; return 1; }
   LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$ncu" --clock-control none \
     --cache-control none --metrics gpu__time_duration.sum --csv --page raw \
-    --kernel-name 'regex:^(?!.*RandomFill)' --launch-count "${PROFILE_KERNELS:-4000}" \
-    "$BIN/vla-bench" --device=cuda --batch=1 --steps=1 --warmup=0 --reuse=none --decode=greedy \
-    --cuda_graphs=false --json="$WORK/profile_bench.json" >"$WORK/ncu.csv" 2>"$WORK/ncu.err"
+    --kernel-name 'regex:^(?!.*RandomFill)' --launch-count "$3" \
+    "$BIN/vla-bench" --device=cuda --batch=1 --steps=1 --warmup="$2" --reuse="$1" \
+    --decode=greedy --cuda_graphs=false --json="$WORK/profile_bench.json" \
+    >"$WORK/ncu_$1.csv" 2>"$WORK/ncu_$1.err"
   local rc=$?
-  tail -n 5 "$WORK/ncu.err"
-  python3 tests/bench/ncu_summary.py "$WORK/ncu.csv" --top 50 || rc=1
+  tail -n 5 "$WORK/ncu_$1.err"
+  echo "(reuse $1, $(( $2 + 1 )) step(s) profiled)"
+  python3 tests/bench/ncu_summary.py "$WORK/ncu_$1.csv" --top 50 || rc=1
   return $rc
 }
 export -f profile
-run_step profile 100 profile
+run_step profile 100 profile none 0 "${PROFILE_KERNELS:-4000}"
 sed -n '/^ncu: /,$p' "$WORK/logs/profile.log" >>"$SUMMARY"
+# InfoEntropy's step (its attention statistics in the prefill): a warmup step, then the timed one.
+run_step profile_infoentropy 120 profile infoentropy 1 8000
+sed -n '/^(reuse/,$p' "$WORK/logs/profile_infoentropy.log" | head -n 40 >>"$SUMMARY"
 
 # --- compute-sanitizer, with the CPU-side tests alongside ----------------------------------------
 cpu_tests() {

@@ -158,6 +158,7 @@ __global__ void HeadMeanKernel(const bf16* probs, int64_t sp, int heads, bf16* m
        i += int64_t{gridDim.x} * blockDim.x) {
     const int64_t w = i / cols, j = i % cols;
     float s = 0.f;
+#pragma unroll 8
     for (int h = 0; h < heads; ++h) s += __bfloat162float(probs[(w * heads + h) * sp + j]);
     mean[w * sm + j] = __float2bfloat16_rn(s / static_cast<float>(heads));
   }
