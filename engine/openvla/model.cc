@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
+#include <map>
 #include <set>
 
 #include "absl/strings/str_cat.h"
@@ -14,6 +15,10 @@
 
 namespace vla::openvla {
 namespace {
+
+// The graph-scope key of EncodeImages at batch B is kVisionGraphKey + B (the decode passes' keys
+// are hashes of their structure).
+constexpr uint64_t kVisionGraphKey = 0x5649'5349'4f4e'0000ull;
 
 struct Linear {
   Tensor w, b;  // w [out, in]; b [1, out] or empty
@@ -230,6 +235,8 @@ struct OpenVlaModel::Impl {
   std::vector<LlamaLayer> layers;
   Tensor final_norm;
   Tensor lm_head;  // [vocab, d]
+  // Per batch size: the persistent pixel buffer the vision graph of that size reads (PixelInput).
+  std::map<int64_t, Tensor> pixel_inputs;
 
   void Dump(std::string_view name, const Tensor& t) {
     if (dump) dump(name, t);
@@ -238,23 +245,19 @@ struct OpenVlaModel::Impl {
   absl::StatusOr<Tensor> Alloc(int64_t rows, int64_t cols) { return be->Alloc(rows, cols); }
 
   // One tower's input tokens [B * (prefix + 256), width]: per image its class and register
-  // tokens, then its patches (the planes of this tower at `channel_offset`) projected and
-  // position-embedded.
-  absl::StatusOr<Tensor> EmbedPatches(const VitTower& tower,
-                                      std::span<const std::vector<float>* const> pixels,
+  // tokens, then its patches (the planes of this tower at `channel_offset` of the uploaded
+  // pixels, [B * 6 * 224, 224]) projected and position-embedded.
+  absl::StatusOr<Tensor> EmbedPatches(const VitTower& tower, const Tensor& pixels, int64_t batch,
                                       int channel_offset) {
     const auto& config = tower.cfg;
-    const int64_t batch = static_cast<int64_t>(pixels.size());
     const int64_t prefix = config.num_prefix_tokens();
     const int64_t tokens = config.num_patches() + prefix;
-    const int64_t plane = static_cast<int64_t>(kImageSize) * kImageSize;
     ASSIGN_OR_RETURN(Tensor hidden, Alloc(batch * tokens, config.embed_dim));
-    ASSIGN_OR_RETURN(Tensor image, Alloc(3 * kImageSize, kImageSize));
     ASSIGN_OR_RETURN(Tensor patches,
                      Alloc(config.num_patches(), 3LL * config.patch_size * config.patch_size));
     for (int64_t b = 0; b < batch; ++b) {
-      RETURN_IF_ERROR(be->Upload(
-          std::span<const float>(pixels[b]->data() + channel_offset * plane, 3 * plane), image));
+      const int64_t first = (b * 6 + channel_offset) * kImageSize;
+      const Tensor image = pixels.RowSlice(first, first + 3 * kImageSize);
       be->Patchify(image, kImageSize, kImageSize, config.patch_size, patches);
       Tensor item = hidden.RowSlice(b * tokens, (b + 1) * tokens);
       Tensor body = item.RowSlice(prefix, tokens);
@@ -271,14 +274,12 @@ struct OpenVlaModel::Impl {
 
   // Runs one tower over B images: pixel planes for this tower → [B * 256, width] patch
   // features (the prefix tokens dropped after the last block).
-  absl::StatusOr<Tensor> RunTower(const VitTower& tower,
-                                  std::span<const std::vector<float>* const> pixels,
+  absl::StatusOr<Tensor> RunTower(const VitTower& tower, const Tensor& pixels, int64_t batch,
                                   int channel_offset) {
     const auto& config = tower.cfg;
-    const int64_t batch = static_cast<int64_t>(pixels.size());
     const int64_t num_patches = config.num_patches(), prefix = config.num_prefix_tokens();
     const int64_t tokens = num_patches + prefix, width = config.embed_dim;
-    ASSIGN_OR_RETURN(Tensor hidden, EmbedPatches(tower, pixels, channel_offset));
+    ASSIGN_OR_RETURN(Tensor hidden, EmbedPatches(tower, pixels, batch, channel_offset));
     ASSIGN_OR_RETURN(Tensor normed, Alloc(batch * tokens, width));
     ASSIGN_OR_RETURN(Tensor qkv, Alloc(batch * tokens, 3 * width));
     ASSIGN_OR_RETURN(Tensor attn, Alloc(batch * tokens, width));
@@ -320,10 +321,41 @@ struct OpenVlaModel::Impl {
         return absl::InvalidArgumentError("pixel values must be [6, 224, 224]");
       }
     }
+    ASSIGN_OR_RETURN(Tensor input, PixelInput(batch));
+    for (int64_t b = 0; b < batch; ++b) {
+      RETURN_IF_ERROR(
+          be->Upload(*pixels[b], input.RowSlice(b * 6 * kImageSize, (b + 1) * 6 * kImageSize)));
+    }
+    // Both towers and the projector as one graph scope per batch size (their ops and shapes
+    // depend on the batch only, the input is the persistent PixelInput): a CUDA backend
+    // replays them as one graph instead of ~700 launches. Dumps read tensors back: no scope.
+    if (!dump && be->BeginGraph(kVisionGraphKey + static_cast<uint64_t>(batch))) {
+      absl::StatusOr<Tensor> out = EncodeUploaded(input, batch);
+      const absl::Status end = be->EndGraph();
+      if (end.ok()) return out;
+      if (!absl::IsAborted(end)) return end;
+      // ABORTED: nothing of the scope ran; run the towers as plain ops.
+    }
+    return EncodeUploaded(input, batch);
+  }
+
+  // The pixels' device buffer for `batch` images, [batch * 6 * 224, 224] (per image its six
+  // planes: DINOv2's three, then SigLIP's), allocated once per batch size so that the vision
+  // graph of that size always reads the same address.
+  absl::StatusOr<Tensor> PixelInput(int64_t batch) {
+    auto it = pixel_inputs.find(batch);
+    if (it != pixel_inputs.end()) return it->second;
+    ASSIGN_OR_RETURN(Tensor t, Alloc(batch * 6 * kImageSize, kImageSize));
+    pixel_inputs.emplace(batch, t);
+    return t;
+  }
+
+  // The towers and the projector over uploaded pixels → [B * 256, hidden].
+  absl::StatusOr<Tensor> EncodeUploaded(const Tensor& pixels, int64_t batch) {
     const int64_t rows = batch * kNumVisualTokens;
     const int64_t dino_width = cfg.dino.embed_dim, siglip_width = cfg.siglip.embed_dim;
-    ASSIGN_OR_RETURN(Tensor dino_features, RunTower(dino, pixels, 0));
-    ASSIGN_OR_RETURN(Tensor siglip_features, RunTower(siglip, pixels, 3));
+    ASSIGN_OR_RETURN(Tensor dino_features, RunTower(dino, pixels, batch, 0));
+    ASSIGN_OR_RETURN(Tensor siglip_features, RunTower(siglip, pixels, batch, 3));
     Dump("vit.dino.out", dino_features);
     Dump("vit.siglip.out", siglip_features);
     ASSIGN_OR_RETURN(Tensor fused, Alloc(rows, dino_width + siglip_width));
