@@ -533,85 +533,6 @@ __global__ void __launch_bounds__(kWarps * 32) AttentionProbsKernel(AttentionArg
   }
 }
 
-// AttentionProbs for a block of kProbRows query rows of one head at once (grid: row blocks x
-// heads): the head's key rows [0, key_end) are copied into shared memory once (rows padded by one
-// bf16 pair, so the 32 keys a warp reads at one dim sit in 32 banks), the block's scaled query rows
-// beside them; each thread scores its keys against all kProbRows rows, then one warp per row takes
-// the softmax and writes it. The per-row kernel above reads every key row once per query row and
-// head from global memory, which the statistics' ~34 text rows x 32 heads made a 57 µs kernel.
-constexpr int kProbRows = 8;
-constexpr int kProbThreads = 32 * kProbRows;  // one warp per row for the softmax
-
-// Dynamic shared memory of AttentionProbsBlockKernel for `keys` keys of `hd` (even) dims.
-size_t ProbsBlockSmemBytes(int64_t keys, int hd) {
-  return sizeof(bf16) * static_cast<size_t>(keys) * (hd + 2)       // K rows, padded
-         + sizeof(float) * kProbRows * hd                          // scaled queries
-         + sizeof(float) * kProbRows * static_cast<size_t>(keys);  // scores
-}
-
-__global__ void __launch_bounds__(kProbThreads)
-    AttentionProbsBlockKernel(AttentionArgs a, int64_t key_end, bf16* probs, int64_t sp) {
-  extern __shared__ __align__(16) unsigned char smem[];
-  const int hd = a.head_dim, kst = hd + 2;
-  bf16* ks = reinterpret_cast<bf16*>(smem);                                       // [key_end][kst]
-  float* qs = reinterpret_cast<float*>(ks + static_cast<size_t>(key_end) * kst);  // [rows][hd]
-  float* sc = qs + kProbRows * hd;                                                // [rows][key_end]
-  const int64_t q0 = int64_t{blockIdx.x} * kProbRows;
-  const int h = blockIdx.y;
-  const int kvh = h / (a.num_heads / a.num_kv_heads);
-  const int nq = static_cast<int>(a.num_q - q0 < kProbRows ? a.num_q - q0 : kProbRows);
-  const bf16* kg = static_cast<const bf16*>(a.k) + kvh * hd;
-  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
-  for (int64_t j = warp; j < key_end; j += kProbRows) {  // a warp per key row, a lane per pair
-    const bool hidden = a.key_visible != nullptr && a.key_visible[j] == 0;  // may hold NaN
-    for (int d = 2 * lane; d < hd; d += 64) {
-      __nv_bfloat162 v = __floats2bfloat162_rn(0.f, 0.f);
-      if (!hidden) v = *reinterpret_cast<const __nv_bfloat162*>(kg + j * a.sk + d);
-      *reinterpret_cast<__nv_bfloat162*>(ks + j * kst + d) = v;
-    }
-  }
-  for (int i = threadIdx.x; i < kProbRows * hd; i += kProbThreads) {
-    const int r = i / hd, d = i % hd;
-    qs[i] = r < nq ? __bfloat162float(static_cast<const bf16*>(a.q)[(q0 + r) * a.sq + h * hd + d]) *
-                         a.scale
-                   : 0.f;
-  }
-  __syncthreads();
-  for (int64_t j = threadIdx.x; j < key_end; j += kProbThreads) {
-    float acc[kProbRows] = {};
-    const bf16* kr = ks + j * kst;
-    for (int d = 0; d < hd; d += 2) {
-      const float2 kv = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(kr + d));
-#pragma unroll
-      for (int r = 0; r < kProbRows; ++r)
-        acc[r] += qs[r * hd + d] * kv.x + qs[r * hd + d + 1] * kv.y;
-    }
-    const bool visible = a.key_visible == nullptr || a.key_visible[j] != 0;
-#pragma unroll
-    for (int r = 0; r < kProbRows; ++r) {
-      const bool seen = visible && r < nq && j < KeyCount(a, q0 + r);
-      sc[r * key_end + j] = seen ? acc[r] : -INFINITY;
-    }
-  }
-  __syncthreads();
-  const int r = warp;
-  if (r >= nq) return;
-  const float* row = sc + r * key_end;
-  float m = -FLT_MAX;
-  for (int64_t j = lane; j < key_end; j += 32) m = fmaxf(m, row[j]);
-  m = WarpMax(m);
-  float sum = 0.f;
-  for (int64_t j = lane; j < key_end; j += 32)
-    sum += row[j] == -INFINITY ? 0.f : __expf(row[j] - m);
-  sum = WarpSum(sum);
-  const float inv = sum > 0.f ? 1.f / sum : 0.f;
-  bf16* out = probs + ((q0 + r) * a.num_heads + h) * sp;
-  for (int64_t j = lane; j < a.num_k; j += 32) {
-    const float p = j < key_end && row[j] != -INFINITY ? __expf(row[j] - m) * inv : 0.f;
-    out[j] = __float2bfloat16_rn(p);
-  }
-}
-
 bool Valid(const AttentionArgs& a) {
   return a.head_dim > 0 && a.head_dim <= kMaxHeadDim && a.num_kv_heads > 0 &&
          a.num_heads % a.num_kv_heads == 0 && a.num_batches == 1;
@@ -721,23 +642,6 @@ cudaError_t DecodeAttentionSplit(void* q, int64_t sq, void* k_new, int64_t sk_ne
 
 cudaError_t AttentionProbs(const AttentionArgs& a, void* probs, int64_t sp, cudaStream_t stream) {
   if (!Valid(a)) return cudaErrorInvalidValue;
-  // The block kernel where a head's keys fit in shared memory.
-  const int64_t key_end = a.num_k;
-  const size_t block_smem = ProbsBlockSmemBytes(key_end, a.head_dim);
-  const bool aligned4 = (reinterpret_cast<uintptr_t>(a.k) % 4) == 0 && a.sk % 2 == 0;
-  if (a.num_q > 0 && a.num_k > 0 && a.head_dim % 2 == 0 && aligned4 && block_smem <= 200 * 1024) {
-    if (block_smem > 48 * 1024) {
-      const cudaError_t e = cudaFuncSetAttribute(AttentionProbsBlockKernel,
-                                                 cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                                 static_cast<int>(block_smem));
-      if (e != cudaSuccess) return e;
-    }
-    const dim3 grid(static_cast<unsigned>((a.num_q + kProbRows - 1) / kProbRows),
-                    static_cast<unsigned>(a.num_heads));
-    AttentionProbsBlockKernel<<<grid, kProbThreads, block_smem, stream>>>(
-        a, key_end, static_cast<bf16*>(probs), sp);
-    return cudaGetLastError();
-  }
   if (a.num_q > 0 && a.num_k > 0) {
     const size_t smem = static_cast<size_t>(a.num_k) * sizeof(float);
     if (smem > 48 * 1024) {

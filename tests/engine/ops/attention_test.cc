@@ -329,20 +329,6 @@ TEST_F(AttentionTest, ProbsOfTextRows) {
               .causal = true, .masked = 0.4, .nan_in_masked = true});
 }
 
-TEST_F(AttentionTest, ProbsAtTheServedShapesAndTheirFallbacks) {
-  // OpenVLA-7B's statistics (34 text rows over the 291-position prompt, 32 heads of 128): the
-  // shared-memory block kernel; an odd head_dim and 800 keys of 128 dims (208 KB of keys, over the
-  // block kernel's budget) take the per-row kernel.
-  std::vector<int32_t> text(34);
-  std::iota(text.begin(), text.end(), 257);
-  CheckProbs({.tk = 291, .q_pos = text, .heads = 32, .kv_heads = 32, .head_dim = 128,
-              .causal = true, .masked = 0.2, .nan_in_masked = true});
-  CheckProbs({.tk = 120, .q_pos = {7, 100, 119}, .heads = 3, .kv_heads = 3, .head_dim = 33,
-              .causal = true});
-  CheckProbs({.tk = 800, .q_pos = {5, 799}, .heads = 2, .kv_heads = 2, .head_dim = 128,
-              .causal = true, .masked = 0.1});
-}
-
 TEST_F(AttentionTest, ProbsOfAQuerySubset) {
   CheckProbs({.tk = 300, .q_pos = {5, 17, 290}, .heads = 8, .kv_heads = 2, .head_dim = 128,
               .causal = true, .masked = 0.3, .cache_rows = 310, .nan_in_masked = true});
