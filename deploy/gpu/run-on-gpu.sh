@@ -290,24 +290,43 @@ ANCHOR_LEFT=$(( $(remaining) - 110 ))   # leaves time for the episode and the sa
 ((ANCHOR_LEFT < 30)) && ANCHOR_LEFT=30
 run_step anchor $((ANCHOR_LEFT + 60)) anchor "$ANCHOR_LEFT"
 
-# --- one gRPC episode on the GPU ---------------------------------------------------------------
-episode() {
-  local ready="$WORK/ready.json" pid addr
-  # A simple command (not the vrun function) so that $! is the server itself.
+# start_server NAME WAIT_S [vla-server flags...]: starts vla-server on $SERVER_DEVICE with the
+# flags, logging to $WORK/NAME.log, and waits up to WAIT_S for its ready file; sets SERVER_PID,
+# SERVER_ADDR (gRPC) and SERVER_METRICS. A simple command (not vrun) so that $! is the server.
+start_server() {
+  local name=$1 wait_s=$2
+  shift 2
+  local ready="$WORK/$name.ready.json"
   LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$BIN/vla-server" \
     --device="${SERVER_DEVICE:-cuda}" --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 \
-    --ready_file="$ready" >"$WORK/server.log" 2>&1 &
-  pid=$!
-  for _ in $(seq 1 120); do
+    --ready_file="$ready" "$@" >"$WORK/$name.log" 2>&1 &
+  SERVER_PID=$!
+  for _ in $(seq 1 $((wait_s * 2))); do
     [[ -f "$ready" ]] && break
-    kill -0 "$pid" 2>/dev/null || break
+    kill -0 "$SERVER_PID" 2>/dev/null || break
     sleep 0.5
   done
   if [[ ! -f "$ready" ]]; then
-    echo "server did not become ready"; cat "$WORK/server.log"; kill -9 "$pid" 2>/dev/null; return 1
+    echo "server did not become ready"; cat "$WORK/$name.log"; kill -9 "$SERVER_PID" 2>/dev/null
+    return 1
   fi
-  addr=$(sed -n 's/.*"grpc": "\([^"]*\)".*/\1/p' "$ready")
-  local maddr; maddr=$(sed -n 's/.*"metrics": "\([^"]*\)".*/\1/p' "$ready")
+  SERVER_ADDR=$(sed -n 's/.*"grpc": "\([^"]*\)".*/\1/p' "$ready")
+  SERVER_METRICS=$(sed -n 's/.*"metrics": "\([^"]*\)".*/\1/p' "$ready")
+}
+# stop_server NAME: SIGINT, up to 10 s to drain, then SIGKILL; the tail of its log.
+stop_server() {
+  kill -INT "$SERVER_PID" 2>/dev/null
+  for _ in $(seq 1 20); do kill -0 "$SERVER_PID" 2>/dev/null || break; sleep 0.5; done
+  kill -9 "$SERVER_PID" 2>/dev/null && echo "server did not stop on SIGINT within 10 s: killed"
+  echo "--- server log"; tail -n 40 "$WORK/$1.log"
+}
+export -f start_server stop_server
+
+# --- one gRPC episode on the GPU ---------------------------------------------------------------
+episode() {
+  local addr maddr
+  start_server server 60 || return 1
+  addr=$SERVER_ADDR maddr=$SERVER_METRICS
   echo "server ready on $addr (metrics $maddr)"
   vrun "$BIN/vla-client" --server="$addr" info
   vrun "$BIN/vla-client" --server="$addr" episode --json --steps=12 --frames=synthetic \
@@ -320,10 +339,7 @@ episode() {
 import sys, urllib.request
 print(urllib.request.urlopen("http://%s/metrics" % sys.argv[1], timeout=5).read().decode())
 PY
-  kill -INT "$pid" 2>/dev/null
-  for _ in $(seq 1 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
-  kill -9 "$pid" 2>/dev/null && echo "server did not stop on SIGINT within 10 s: killed"
-  echo "--- server log"; tail -n 40 "$WORK/server.log"
+  stop_server server
   return $rc
 }
 export -f episode
@@ -331,20 +347,9 @@ run_step episode 60 episode
 
 # --- a lost device, once on the GPU: the server answers UNAVAILABLE and exits 3 ---------------------
 device_fault() {
-  local ready="$WORK/fault_ready.json" pid addr status
-  LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$BIN/vla-server" \
-    --device="${SERVER_DEVICE:-cuda}" --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 \
-    --debug_inject_fault=device_lost@2 --ready_file="$ready" >"$WORK/fault_server.log" 2>&1 &
-  pid=$!
-  for _ in $(seq 1 120); do
-    [[ -f "$ready" ]] && break
-    kill -0 "$pid" 2>/dev/null || break
-    sleep 0.5
-  done
-  if [[ ! -f "$ready" ]]; then
-    echo "server did not become ready"; cat "$WORK/fault_server.log"; kill -9 "$pid" 2>/dev/null; return 1
-  fi
-  addr=$(sed -n 's/.*"grpc": "\([^"]*\)".*/\1/p' "$ready")
+  local pid addr status
+  start_server fault_server 60 --debug_inject_fault=device_lost@2 || return 1
+  pid=$SERVER_PID addr=$SERVER_ADDR
   vrun "$BIN/vla-client" --server="$addr" episode --steps=6 --frames=synthetic \
     --instruction="pick up the black bowl" --unnorm_key=bridge_orig 2>&1 | tail -n 12
   echo "client rc=${PIPESTATUS[0]} (expected non-zero: UNAVAILABLE from the third Step on)"
@@ -362,31 +367,17 @@ run_step device_fault 40 device_fault
 
 # --- 32 concurrent sessions against the GPU server at OpenVLA-7B shapes (random weights) ---------
 loadgen() {
-  local dir="$WORK/openvla-7b-random" ready="$WORK/lg_ready.json" pid addr policy rc=0
-  vrun "$BIN/vla-make-tiny-model" --out "$dir" --config_only --shapes="${LOADGEN_SHAPES:-openvla-7b}" || return 1
-  LD_LIBRARY_PATH="$VLA_LIBS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" "$BIN/vla-server" \
-    --device="${SERVER_DEVICE:-cuda}" --model="$dir" --random_weights_seed=1 --max_batch=32 \
-    --listen=127.0.0.1:0 --metrics_listen=127.0.0.1:0 --ready_file="$ready" \
-    >"$WORK/lg_server.log" 2>&1 &
-  pid=$!
-  for _ in $(seq 1 240); do
-    [[ -f "$ready" ]] && break
-    kill -0 "$pid" 2>/dev/null || break
-    sleep 0.5
-  done
-  if [[ ! -f "$ready" ]]; then
-    echo "server did not become ready"; cat "$WORK/lg_server.log"; kill -9 "$pid" 2>/dev/null; return 1
-  fi
-  addr=$(sed -n 's/.*"grpc": "\([^"]*\)".*/\1/p' "$ready")
+  local dir="$WORK/openvla-7b-random" addr policy rc=0
+  vrun "$BIN/vla-make-tiny-model" --out "$dir" --config_only \
+    --shapes="${LOADGEN_SHAPES:-openvla-7b}" || return 1
+  start_server lg_server 120 --model="$dir" --random_weights_seed=1 --max_batch=32 || return 1
+  addr=$SERVER_ADDR
   for policy in none infoentropy; do
     vrun "$BIN/vla-loadgen" --server="$addr" --sessions="${LOADGEN_SESSIONS:-32}" \
       --steps="${LOADGEN_STEPS:-10}" --frames=synthetic --policy="$policy" --check_isolation \
       --progress=false --deadline_s=100 --json="$WORK/loadgen_$policy.json" | tail -n 25 || rc=1
   done
-  kill -INT "$pid" 2>/dev/null
-  for _ in $(seq 1 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
-  kill -9 "$pid" 2>/dev/null
-  echo "--- server log"; tail -n 15 "$WORK/lg_server.log"
+  stop_server lg_server
   python3 - "$OUT/bench.json" "$WORK" <<'PY'
 import json, os, sys
 main_path, work = sys.argv[1], sys.argv[2]
