@@ -14,6 +14,8 @@
 #include "engine/openvla/reuse_plan.h"
 #include "tools/lib/tiny_model.h"
 #include "gtest/gtest.h"
+#include "tests/common/random_rgb_image.h"
+#include "tests/common/rel_diff.h"
 #include "tests/common/scoped_temp_dir.h"
 
 namespace vla::openvla {
@@ -21,25 +23,9 @@ namespace {
 
 namespace fs = std::filesystem;
 
-RgbImage RandomImage(uint32_t seed) {
-  std::mt19937 rng(seed);
-  RgbImage im;
-  im.width = im.height = kImageSize;
-  im.pixels.resize(static_cast<size_t>(kImageSize) * kImageSize * 3);
-  for (auto& p : im.pixels) p = static_cast<uint8_t>(rng() & 0xff);
-  return im;
-}
+using test::RandomImage;
 
-// max |a - b| relative to max |b|.
-double RelDiff(const std::vector<float>& a, const std::vector<float>& b) {
-  EXPECT_EQ(a.size(), b.size());
-  double num = 0, den = 0;
-  for (size_t i = 0; i < std::min(a.size(), b.size()); ++i) {
-    num = std::max(num, static_cast<double>(std::fabs(a[i] - b[i])));
-    den = std::max(den, static_cast<double>(std::fabs(b[i])));
-  }
-  return den == 0 ? num : num / den;
-}
+using test::RelDiff;
 
 class ModelBatchTest : public ::testing::Test {
  protected:

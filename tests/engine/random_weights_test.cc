@@ -16,6 +16,7 @@
 #include "tools/lib/tiny_model.h"
 #include "tools/lib/tiny_tokenizer.h"
 #include "gtest/gtest.h"
+#include "tests/common/random_rgb_image.h"
 #include "tests/common/scoped_temp_dir.h"
 
 namespace vla::openvla {
@@ -23,14 +24,7 @@ namespace {
 
 namespace fs = std::filesystem;
 
-RgbImage RandomImage(uint32_t seed) {
-  std::mt19937 rng(seed);
-  RgbImage im;
-  im.width = im.height = kImageSize;
-  im.pixels.resize(static_cast<size_t>(kImageSize) * kImageSize * 3);
-  for (auto& p : im.pixels) p = static_cast<uint8_t>(rng() & 0xff);
-  return im;
-}
+using test::RandomImage;
 
 class RandomWeightsPipelineTest : public ::testing::Test {
  protected:

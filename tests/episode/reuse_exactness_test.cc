@@ -23,6 +23,7 @@
 #include "selection/flops.h"
 #include "selection/policy.h"
 #include "episode/step_planner.h"
+#include "tests/common/rel_diff.h"
 #include "tests/common/synthetic_rgb_frame.h"
 #include "tests/common/tiny_pipeline.h"
 
@@ -36,16 +37,7 @@ constexpr int kVisual = openvla::kNumVisualTokens;
 
 using test::SyntheticRgbFrame;
 
-// max |a - b| / max |b|.
-double RelDiff(const std::vector<float>& a, const std::vector<float>& b) {
-  EXPECT_EQ(a.size(), b.size());
-  double num = 0, den = 0;
-  for (size_t i = 0; i < std::min(a.size(), b.size()); ++i) {
-    num = std::max(num, static_cast<double>(std::fabs(a[i] - b[i])));
-    den = std::max(den, static_cast<double>(std::fabs(b[i])));
-  }
-  return den == 0 ? num : num / den;
-}
+using test::RelDiff;
 
 class ReuseExactnessTest : public test::TinyPipelineTest {
  protected:

@@ -44,6 +44,7 @@
 #include "engine/openvla/preprocess.h"
 #include "engine/openvla/reuse_plan.h"
 #include "gtest/gtest.h"
+#include "tests/common/random_rgb_image.h"
 #include "tests/engine/ops/op_test_util.h"
 
 namespace vla::ops_test {
@@ -69,14 +70,7 @@ constexpr double kTolStats = 6e-2;
 constexpr double kTolSameBackend = 1e-2;
 constexpr double kGuard = 3e-2;
 
-RgbImage RandomImage(uint32_t seed) {
-  std::mt19937 rng(seed);
-  RgbImage im;
-  im.width = im.height = openvla::kImageSize;
-  im.pixels.resize(static_cast<size_t>(im.width) * im.height * 3);
-  for (auto& p : im.pixels) p = static_cast<uint8_t>(rng() & 0xff);
-  return im;
-}
+using test::RandomImage;
 
 ReusePlan Plan(int first, int last, int stop, uint8_t drop) {
   ReusePlan p;
