@@ -324,6 +324,18 @@ absl::Status RemoveStaleWeights(const fs::path& dir) {
   return absl::OkStatus();
 }
 
+// Creates `out` if needed and clears what would make it look complete or mixed: config.json (it
+// marks a complete directory, so an interrupted run leaves none) and stale weight files.
+absl::Status PrepareModelDir(const fs::path& out) {
+  std::error_code ec;
+  fs::create_directories(out, ec);
+  if (ec) {
+    return absl::InternalError(absl::StrCat("cannot create ", out.string(), ": ", ec.message()));
+  }
+  fs::remove(out / "config.json", ec);
+  return RemoveStaleWeights(out);
+}
+
 absl::Status WriteWeights(const fs::path& dir, const std::vector<TensorSpec>& specs, uint64_t seed,
                           int shards) {
   const int n = static_cast<int>(specs.size());
@@ -447,12 +459,7 @@ absl::Status WriteTinyModel(const std::string& dir, uint64_t seed, int shards) {
         absl::StrCat("tiny model: shards must be in [1, ", specs.size(), "], got ", shards));
   }
   const fs::path out(dir);
-  std::error_code ec;
-  fs::create_directories(out, ec);
-  if (ec) return absl::InternalError(absl::StrCat("cannot create ", dir, ": ", ec.message()));
-  // config.json marks a complete directory: remove it first so an interrupted run leaves none.
-  fs::remove(out / "config.json", ec);
-  RETURN_IF_ERROR(RemoveStaleWeights(out));
+  RETURN_IF_ERROR(PrepareModelDir(out));
 
   ASSIGN_OR_RETURN(const std::string tokenizer, TrainTinyTokenizer());
   RETURN_IF_ERROR(checkpoint::WriteFileAtomically((out / "tokenizer.model").string(), tokenizer));
@@ -492,12 +499,8 @@ checkpoint::OpenVlaConfig OpenVla7bConfig() {
 absl::Status WriteConfigOnlyModel(const std::string& dir, ModelShapes shapes) {
   if (dir.empty()) return absl::InvalidArgumentError("config-only model: empty output directory");
   const fs::path out(dir);
+  RETURN_IF_ERROR(PrepareModelDir(out));
   std::error_code ec;
-  fs::create_directories(out, ec);
-  if (ec) return absl::InternalError(absl::StrCat("cannot create ", dir, ": ", ec.message()));
-  // config.json marks a complete directory: remove it first so an interrupted run leaves none.
-  fs::remove(out / "config.json", ec);
-  RETURN_IF_ERROR(RemoveStaleWeights(out));
   if (!fs::remove(out / "dataset_statistics.json", ec) && ec) {
     return absl::InternalError(
         absl::StrCat("cannot remove ", dir, "/dataset_statistics.json: ", ec.message()));
