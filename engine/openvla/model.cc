@@ -236,6 +236,8 @@ struct OpenVlaModel::Impl {
   Tensor final_norm;
   Tensor lm_head;  // [vocab, d]
   // Per batch size: the persistent pixel buffer the vision graph of that size reads (PixelInput).
+  // Never freed: one per batch size served, 0.6 MB per image (≈ 0.3 GB if every size 1-32 runs);
+  // one buffer regrown for the largest batch would move under the graphs recorded before it.
   std::map<int64_t, Tensor> pixel_inputs;
 
   void Dump(std::string_view name, const Tensor& t) {
